@@ -57,7 +57,6 @@ for _i, _a in enumerate(_AXES):
     _e[_i] = 1.0
     AXIS_VECTORS[_a] = _e
     AXIS_VECTORS["-" + _a] = -_e
-    AXIS_VECTORS["+" + _a] = _e
 del _i, _a, _e
 
 _SIGNED = ("x", "-x", "y", "-y", "z", "-z")
