@@ -1,0 +1,25 @@
+"""The GizmoAct renderer: headless moderngl on EGL (llvmpipe on a CPU, the GPU's EGL driver where present).
+
+* :mod:`~gizmo_gym.render.context` — one lazily created context per process (``get_context``,
+  ``release_context``).
+* :mod:`~gizmo_gym.render.camera` — ``Camera`` (pinhole, OpenCV convention, integer pixel centres) and
+  ``OrthoCamera``.
+* :mod:`~gizmo_gym.render.rgbd` — ``MeshInstance`` and ``render_rgbd`` (simulated RGB-D captures).
+
+Imports nothing from ``expert``, ``trainers`` or ``upstream``.
+"""
+
+from gizmo_gym.render.camera import Camera, OrthoCamera, look_at_pose
+from gizmo_gym.render.context import get_context, release_context, renderer_info
+from gizmo_gym.render.rgbd import MeshInstance, render_rgbd
+
+__all__ = [
+    "Camera",
+    "OrthoCamera",
+    "look_at_pose",
+    "get_context",
+    "release_context",
+    "renderer_info",
+    "MeshInstance",
+    "render_rgbd",
+]
