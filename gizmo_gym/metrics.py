@@ -28,6 +28,7 @@ from gizmo_gym.pose import as_pose, box_corners
 __all__ = [
     "box_iou_3d",
     "box_giou_3d",
+    "box_overlap_3d",
     "box_volume",
     "add_sb",
     "add_sb_success",
@@ -75,8 +76,12 @@ def _clip(faces: list[np.ndarray], n: np.ndarray, d: float, eps: float) -> list[
     """Clip a closed convex polyhedron (list of planar convex polygons) by the half-space n·x <= d."""
     out_faces: list[np.ndarray] = []
     cap: list[np.ndarray] = []
-    for poly in faces:
-        s = poly @ n - d
+    signed = [poly @ n - d for poly in faces]
+    if any((np.abs(s) <= eps).all() for s in signed):
+        # A face lies on the plane: it is a supporting plane, nothing is cut and no cap is needed
+        # (adding one would count that face twice).
+        return [poly for poly, s in zip(faces, signed) if (s <= eps).all()]
+    for poly, s in zip(faces, signed):
         if (s <= eps).all():
             out_faces.append(poly)
             cap.extend(poly[np.abs(s) <= eps])
@@ -154,14 +159,19 @@ def box_iou_3d(a, b) -> float:
     return float(min(max(inter / union, 0.0), 1.0)) if union > 0 else 0.0
 
 
-def box_giou_3d(a, b) -> float:
-    """Generalised IoU of oriented boxes, in (-1, 1]; enclosure = convex hull of the 16 corners."""
+def box_overlap_3d(a, b) -> tuple[float, float]:
+    """``(IoU, GIoU)`` of two oriented boxes, sharing one intersection computation."""
     inter = _intersection_volume(a, b)
     union = box_volume(a) + box_volume(b) - inter
     iou = min(max(inter / union, 0.0), 1.0)
     hull = ConvexHull(np.concatenate([box_corners(a), box_corners(b)])).volume
     hull = max(hull, union)  # the hull contains the union; guard against round-off
-    return float(iou - (hull - union) / hull)
+    return float(iou), float(iou - (hull - union) / hull)
+
+
+def box_giou_3d(a, b) -> float:
+    """Generalised IoU of oriented boxes, in (-1, 1]; enclosure = convex hull of the 16 corners."""
+    return box_overlap_3d(a, b)[1]
 
 
 def add_sb(points_pred: np.ndarray, points_gt: np.ndarray, *, tree_pred: cKDTree | None = None, tree_gt: cKDTree | None = None) -> float:
