@@ -1,0 +1,273 @@
+"""Supervised fine-tuning on expert conversations (paper Sec. 2.3.4, Eq. 8): ``python -m trainers.sft --config C``.
+
+Reads a typed :class:`SFTRunConfig` from YAML, loads any image-text-to-text checkpoint (hub id, local path or
+``tiny:DIR``), and trains it with TRL's ``SFTTrainer`` on a ``datasets`` dataset of ``messages`` + ``images``
+(the format ``expert.generate`` writes). The loss is assistant-only, and assistant turns flagged
+``"train": false`` (injected DART errors) are masked by the chat template (:mod:`trainers.chat`), which is
+Eq. 8 with ``m_{t,j}`` = action tokens and ``w_t`` = the flag. LoRA through PEFT or full fine-tuning;
+checkpoints every ``save_steps`` and resume from the last one in ``output_dir``; the log carries the loss and
+``supervised_token_share`` (loss-bearing tokens / all non-padding tokens of the batch).
+
+Phases, in order: config → model + processor → dataset → trainer → train → save (``output_dir/final``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from trainers.config import ConfigError, load_config, to_dict
+
+DEFAULT_LORA_TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+
+
+@dataclass
+class LoraSettings:
+    """PEFT LoRA settings; ``enabled: false`` means full fine-tuning."""
+
+    enabled: bool = False
+    """Train a LoRA adapter instead of all weights."""
+    r: int = 16
+    """LoRA rank."""
+    alpha: int = 32
+    """LoRA scaling alpha."""
+    dropout: float = 0.05
+    """Dropout on the LoRA path."""
+    target_modules: list[str] = field(default_factory=lambda: list(DEFAULT_LORA_TARGETS))
+    """Module names (suffixes) that get adapters; the defaults cover the language model's linear layers."""
+
+    def to_peft(self):
+        """The ``peft.LoraConfig`` (or ``None`` when disabled)."""
+        if not self.enabled:
+            return None
+        from peft import LoraConfig
+
+        return LoraConfig(r=self.r, lora_alpha=self.alpha, lora_dropout=self.dropout,
+                          target_modules=list(self.target_modules), task_type="CAUSAL_LM")
+
+
+@dataclass
+class SFTRunConfig:
+    """Everything ``python -m trainers.sft`` needs. Field docs double as the YAML reference."""
+
+    model: str
+    """Hub id (e.g. ``Qwen/Qwen2.5-VL-3B-Instruct``), local checkpoint directory, or ``tiny:DIR``."""
+    dataset: str
+    """Directory written by ``datasets.Dataset.save_to_disk`` (``expert.generate --out``) with ``messages`` and
+    ``images`` columns."""
+    output_dir: str
+    """Where checkpoints, ``metrics.json`` and ``final/`` (model + processor) go."""
+    lora: LoraSettings = field(default_factory=LoraSettings)
+    """LoRA or full fine-tuning."""
+    learning_rate: float = 2e-5
+    """Peak learning rate."""
+    lr_scheduler_type: str = "cosine"
+    """transformers scheduler name (``cosine``, ``linear``, ``constant_with_warmup``...)."""
+    warmup_steps: int = 0
+    """Linear warm-up steps."""
+    max_steps: int = -1
+    """Optimizer steps; -1 trains ``num_train_epochs`` epochs."""
+    num_train_epochs: float = 1.0
+    """Epochs when ``max_steps`` is -1."""
+    per_device_train_batch_size: int = 1
+    """Conversations per device per micro-batch."""
+    gradient_accumulation_steps: int = 1
+    """Micro-batches per optimizer step."""
+    max_length: int | None = None
+    """Truncate conversations to this many tokens (``None``: no truncation; keep it above the longest episode,
+    since truncation cuts late turns and their images)."""
+    weight_decay: float = 0.0
+    """AdamW weight decay."""
+    max_grad_norm: float = 1.0
+    """Gradient clipping norm."""
+    logging_steps: int = 10
+    """Log every this many optimizer steps."""
+    save_steps: int = 500
+    """Checkpoint every this many optimizer steps."""
+    save_total_limit: int | None = 2
+    """Keep at most this many checkpoints."""
+    resume: bool = True
+    """Resume from the newest ``checkpoint-*`` in ``output_dir`` when there is one."""
+    dtype: str = "float32"
+    """Weights dtype at load (``float32`` on CPU, ``bfloat16`` on GPUs)."""
+    bf16: bool = False
+    """bf16 mixed precision (GPU only)."""
+    gradient_checkpointing: bool = False
+    """Recompute activations in the backward (saves memory on GPUs; off on CPU)."""
+    attn_implementation: str | None = None
+    """``sdpa``, ``flash_attention_2``... (``None``: transformers' default)."""
+    deepspeed: str | None = None
+    """Path to a DeepSpeed JSON config (launch with ``accelerate launch`` / ``deepspeed``)."""
+    dataloader_num_workers: int = 0
+    """Data-loader worker processes."""
+    report_to: str = "none"
+    """``none``, ``tensorboard``, ``wandb``, ``trackio``."""
+    seed: int = 0
+    """Seed of initialisation order, shuffling and dropout."""
+
+
+def _sft_trainer_class():
+    from trl import SFTTrainer
+
+    class GizmoSFTTrainer(SFTTrainer):
+        """``SFTTrainer`` that also logs the share of loss-bearing tokens per batch."""
+
+        def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+            labels, attention = inputs.get("labels"), inputs.get("attention_mask")
+            if labels is not None and attention is not None:
+                mode = "train" if self.model.training else "eval"
+                share = (labels != -100).sum().item() / max(int(attention.sum().item()), 1)
+                self._metrics[mode]["supervised_token_share"].append(share)
+            return super().compute_loss(model, inputs, return_outputs=return_outputs,
+                                        num_items_in_batch=num_items_in_batch)
+
+    return GizmoSFTTrainer
+
+
+def load_dataset_dir(path: str | Path):
+    """Load a ``save_to_disk`` dataset and check it has the conversation columns."""
+    from datasets import load_from_disk
+
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"dataset {path} does not exist (write one with `python -m expert.generate --out {path}`)")
+    ds = load_from_disk(str(path))
+    missing = {"messages", "images"} - set(ds.column_names)
+    if missing:
+        raise ConfigError(f"dataset {path} lacks column(s) {sorted(missing)}; has {ds.column_names}")
+    return ds
+
+
+def build_trainer(cfg: SFTRunConfig, train_dataset=None, model=None, processor=None, callbacks=None):
+    """Construct the ``SFTTrainer`` for a config.
+
+    Args:
+        cfg: the run config.
+        train_dataset: overrides ``cfg.dataset`` (a ``datasets.Dataset`` with ``messages`` / ``images``).
+        model: an already loaded model (defaults to loading ``cfg.model``).
+        processor: an already loaded processor (defaults to loading ``cfg.model``).
+        callbacks: extra ``TrainerCallback`` objects.
+    """
+    from trl import SFTConfig
+
+    from trainers.models import load_model, load_processor
+
+    processor = processor if processor is not None else load_processor(cfg.model)
+    processor.tokenizer.padding_side = "right"  # training pads right; generation (policies) pads left
+    model = model if model is not None else load_model(cfg.model, cfg.dtype, cfg.attn_implementation)
+    dataset = train_dataset if train_dataset is not None else load_dataset_dir(cfg.dataset)
+    args = SFTConfig(
+        output_dir=cfg.output_dir,
+        assistant_only_loss=True,
+        max_length=cfg.max_length,
+        learning_rate=cfg.learning_rate,
+        lr_scheduler_type=cfg.lr_scheduler_type,
+        warmup_steps=cfg.warmup_steps,
+        max_steps=cfg.max_steps,
+        num_train_epochs=cfg.num_train_epochs,
+        per_device_train_batch_size=cfg.per_device_train_batch_size,
+        gradient_accumulation_steps=cfg.gradient_accumulation_steps,
+        weight_decay=cfg.weight_decay,
+        max_grad_norm=cfg.max_grad_norm,
+        logging_steps=cfg.logging_steps,
+        save_steps=cfg.save_steps,
+        save_total_limit=cfg.save_total_limit,
+        bf16=cfg.bf16,
+        gradient_checkpointing=cfg.gradient_checkpointing,
+        deepspeed=cfg.deepspeed,
+        dataloader_num_workers=cfg.dataloader_num_workers,
+        report_to=cfg.report_to,
+        seed=cfg.seed,
+        use_cpu=not _has_accelerator(),
+    )
+    return _sft_trainer_class()(model=model, args=args, train_dataset=dataset, processing_class=processor,
+                                peft_config=cfg.lora.to_peft(), callbacks=callbacks)
+
+
+def _has_accelerator() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+def latest_checkpoint(output_dir: str | Path) -> str | None:
+    """The newest ``checkpoint-N`` directory in ``output_dir``, or ``None``."""
+    from transformers.trainer_utils import get_last_checkpoint
+
+    out = Path(output_dir)
+    return get_last_checkpoint(str(out)) if out.is_dir() else None
+
+
+def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
+    """Run SFT end to end; returns a summary (steps, losses, supervised-token share, trainable parameters, time).
+
+    The model and processor are saved to ``output_dir/final`` and the summary to ``output_dir/metrics.json``.
+    """
+    t0 = time.perf_counter()
+    trainer = build_trainer(cfg, train_dataset=train_dataset)
+    model = trainer.model
+    n_train = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    n_total = sum(p.numel() for p in model.parameters())
+    print(f"== trainers.sft: {cfg.model} | trainable {n_train:,} / {n_total:,} parameters "
+          f"({'LoRA' if cfg.lora.enabled else 'full fine-tuning'})")
+    for k, v in to_dict(cfg).items():
+        print(f"   {k:28s} {v}")
+    resume = latest_checkpoint(cfg.output_dir) if cfg.resume else None
+    if resume:
+        print(f"== resuming from {resume}")
+    result = trainer.train(resume_from_checkpoint=resume)
+    final = Path(cfg.output_dir) / "final"
+    trainer.save_model(str(final))
+    trainer.processing_class.save_pretrained(str(final))
+    history = trainer.state.log_history
+    summary = {
+        "global_step": trainer.state.global_step,
+        "train_loss": result.training_loss,
+        "loss_curve": [h["loss"] for h in history if "loss" in h],
+        "supervised_token_share": [h["supervised_token_share"] for h in history if "supervised_token_share" in h],
+        "trainable_parameters": n_train,
+        "total_parameters": n_total,
+        "resumed_from": resume,
+        "wall_s": time.perf_counter() - t0,
+        "final_dir": str(final),
+    }
+    Path(cfg.output_dir, "metrics.json").write_text(json.dumps(summary, indent=2))
+    print(f"== done: {summary['global_step']} steps, loss {summary['loss_curve'][:1]} -> {summary['loss_curve'][-1:]}, "
+          f"{summary['wall_s']:.1f} s; model in {final}")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """CLI: ``python -m trainers.sft --config configs/sft/tiny.yaml [--set key=value ...]``."""
+    ap = argparse.ArgumentParser(description="SFT of a VLM policy on GizmoAct expert conversations.")
+    ap.add_argument("--config", required=True, help="YAML file with SFTRunConfig fields")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="override top-level fields, YAML-typed (e.g. --set max_steps=10 output_dir=/tmp/x)")
+    args = ap.parse_args(argv)
+    cfg = apply_overrides(load_config(args.config, SFTRunConfig), args.set)
+    return train(cfg)
+
+
+def apply_overrides(cfg, pairs: list[str]):
+    """Return ``cfg`` with ``KEY=VALUE`` overrides applied (values parsed as YAML, checked like the file)."""
+    import yaml
+
+    from trainers.config import from_dict
+
+    if not pairs:
+        return cfg
+    data = to_dict(cfg)
+    for pair in pairs:
+        if "=" not in pair:
+            raise ConfigError(f"override {pair!r} is not KEY=VALUE")
+        key, value = pair.split("=", 1)
+        data[key] = yaml.safe_load(value)
+    return from_dict(type(cfg), data)
+
+
+if __name__ == "__main__":
+    main()
