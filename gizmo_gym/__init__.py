@@ -11,3 +11,9 @@ from gizmo_gym.errors import ActionError, GizmoError, PoseError, RenderError, Ta
 __version__ = "0.1.0"
 
 __all__ = ["ActionError", "GizmoError", "PoseError", "RenderError", "TaskError", "__version__"]
+
+import gymnasium as _gym
+
+if "GizmoPlacement-v0" not in _gym.registry:
+    # The env truncates at its own max_turns; no TimeLimit wrapper.
+    _gym.register(id="GizmoPlacement-v0", entry_point="gizmo_gym.env:GizmoPlacementEnv")

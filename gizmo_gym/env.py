@@ -1,0 +1,374 @@
+"""``GizmoPlacement-v0``: the paper's multi-turn placement loop (Eq. 4) as a Gymnasium environment.
+
+Imports the pose math, the grammar, the metrics, the reward, the renderer and the tasks; nothing from
+``expert``, ``trainers`` or ``upstream``.
+"""
+
+from __future__ import annotations
+
+import os
+import string
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from scipy.spatial import cKDTree
+
+from gizmo_gym import metrics as M
+from gizmo_gym.actions import MAX_ACTION_CHARS, Action, ActionError, PermuteAxis, Stop, SwitchObs, UpdatePose, action_to_dict, parse_action
+from gizmo_gym.conversation import instruction_text
+from gizmo_gym.errors import PoseError, TaskError
+from gizmo_gym.pose import PoseState, apply_permute_axis, apply_update_pose, transform_points
+from gizmo_gym.rewards import giou_level, quantized_reward, rotation_level
+
+__all__ = ["GizmoPlacementEnv", "TEXT_CHARSET", "MAX_PROMPT_CHARS"]
+
+#: Characters of the action and prompt spaces: printable ASCII (Gymnasium's default charset lacks
+#: ``<``, ``{`` and ``"``). Any Python string is accepted by ``step``; this only describes the space.
+TEXT_CHARSET = "".join(sorted(set(string.printable)))
+MAX_PROMPT_CHARS = 4096
+ORTHO_AXES = ("x", "y", "z")
+INVALID_POLICIES = ("terminate", "reject")
+
+
+@dataclass
+class _Episode:
+    state: PoseState
+    turn: int = 0
+    mode: str = "default"
+    last_error: str | None = None
+    done: bool = False
+    invalid: bool = False
+
+
+class GizmoPlacementEnv(gym.Env):
+    """Align a 3D asset to an RGB-D capture by operating a gizmo, one XML action per turn.
+
+    **Task Description.** The asset (a mesh in a unit-box canonical frame) starts at ``x0 = (p, R, s)``
+    and must reach the hidden target ``x*``. Each turn the policy sees the capture and renders of the
+    scene point cloud with the asset, its yellow 3D box and the RGB gizmo, and replies with one action
+    text: ``update_pose`` (Eq. 5), ``permute_axis`` (Eq. 6), ``switch_obs`` (next observation shows six
+    signed-axis asset views) or ``stop``.
+
+    **Randomizations.** Tasks come from ``tasks`` (a directory of task files, a task, or a list) or are
+    generated per reset from ``task_config`` (the embedded default when both are None); the initial pose
+    follows ``initializer`` (``random``, ``boxer``, ``any6d``, ``sam3d``). ``reset(seed=...)`` fixes both.
+
+    **Success Conditions.** The final step's reward is the quantized reward of Eq. 7: joint success
+    needs GIoU >= 0.85 and rotation error <= 10°; the maximum, 9/8, needs GIoU >= 0.925, rotation error
+    <= 5° and a ``stop``. An invalid action scores 0 (and ends the episode under ``invalid_action="terminate"``).
+
+    Args:
+        tasks: a task directory / task file path, a ``Task``, or a sequence of tasks. None = generate.
+        task_config: a ``TaskGenConfig`` or the path of its YAML (used when ``tasks`` is None).
+        initializer: initial-pose distribution; None keeps each task's stored ``x0``.
+        max_turns: turn budget (the paper's 12); the episode is truncated after it.
+        num_views: main views (1-4): capture RGB paired with an overlay render from the same camera.
+        aux_views: auxiliary overlay views from further capture frames.
+        ortho: add orthographic overlays along the local x, y, z axes.
+        image_size: every image is ``image_size x image_size`` RGB.
+        invalid_action: ``"terminate"`` (episode ends, reward 0) or ``"reject"`` (state unchanged, the
+            reason appears in the next prompt, the turn counts).
+        exclude_symmetric: skip tasks with a symmetry annotation (the paper's RL setting).
+        asset_points: surface samples of the asset used for ADD-SB.
+        render_mode: None or ``"rgb_array"`` (one labelled composite of the current images).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(
+        self,
+        tasks: Any = None,
+        task_config: Any = None,
+        initializer: str | None = None,
+        max_turns: int = 12,
+        num_views: int = 1,
+        aux_views: int = 0,
+        ortho: bool = True,
+        image_size: int = 448,
+        invalid_action: str = "terminate",
+        exclude_symmetric: bool = False,
+        asset_points: int = 2048,
+        render_mode: str | None = None,
+    ):
+        from gizmo_gym import tasks as T  # imported here: task generation pulls in trimesh and the meshes
+
+        if not 1 <= int(num_views) <= 4:
+            raise ValueError(f"num_views must be 1..4, got {num_views}")
+        if invalid_action not in INVALID_POLICIES:
+            raise ValueError(f"invalid_action must be one of {INVALID_POLICIES}, got {invalid_action!r}")
+        if initializer is not None and initializer not in T.INITIALIZERS:
+            raise ValueError(f"initializer must be one of {T.INITIALIZERS} or None, got {initializer!r}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if int(max_turns) < 1 or int(image_size) < 32:
+            raise ValueError("max_turns must be >= 1 and image_size >= 32")
+        self.max_turns = int(max_turns)
+        self.num_views = int(num_views)
+        self.aux_views = int(aux_views)
+        self.ortho_axes = ORTHO_AXES if ortho else ()
+        self.image_size = int(image_size)
+        self.invalid_action = invalid_action
+        self.exclude_symmetric = bool(exclude_symmetric)
+        self.initializer = initializer
+        self.asset_points = int(asset_points)
+        self.render_mode = render_mode
+
+        self._task_list: Sequence | None = None
+        self._gen_config = None
+        if tasks is None:
+            cfg = task_config
+            if cfg is None:
+                cfg = T.default_config()
+            elif isinstance(cfg, (str, os.PathLike)):
+                cfg = T.TaskGenConfig.from_yaml(cfg)
+            if initializer is not None:
+                cfg = cfg.replace(initializer=initializer) if hasattr(cfg, "replace") else cfg
+            self._gen_config = cfg
+        elif isinstance(tasks, T.Task):
+            self._task_list = [tasks]
+        elif isinstance(tasks, (str, os.PathLike)):
+            p = Path(tasks)
+            self._task_list = T.TaskSet(p) if p.is_dir() else [T.load_task(p)]
+        else:
+            self._task_list = list(tasks) if not isinstance(tasks, T.TaskSet) else tasks
+        if self._task_list is not None and len(self._task_list) == 0:
+            raise TaskError("the task source is empty")
+
+        n_default = 2 * self.num_views + self.aux_views + len(self.ortho_axes)
+        n_switch = 2 * self.num_views + 6
+        self.max_images = max(n_default, n_switch)
+        S = self.image_size
+        self.observation_space = spaces.Dict(
+            {
+                "images": spaces.Box(0, 255, (self.max_images, S, S, 3), np.uint8),
+                "image_valid": spaces.MultiBinary(self.max_images),
+                "prompt": spaces.Text(max_length=MAX_PROMPT_CHARS, min_length=1, charset=TEXT_CHARSET),
+            }
+        )
+        self.action_space = spaces.Text(max_length=MAX_ACTION_CHARS, min_length=0, charset=TEXT_CHARSET)
+
+        self.task = None
+        self._renderer = None
+        self._ep: _Episode | None = None
+        self._last_obs: dict | None = None
+        self._last_captions: list[str] = []
+
+    # ------------------------------------------------------------------ task handling
+    def _draw_task(self, options: dict | None):
+        from gizmo_gym import tasks as T
+
+        opt = (options or {}).get("task")
+        if isinstance(opt, T.Task):
+            task = opt
+        elif opt is not None and self._task_list is not None:
+            if isinstance(opt, (int, np.integer)):
+                task = self._task_list[int(opt)]
+            else:
+                ids = [t.task_id for t in self._task_list] if not isinstance(self._task_list, T.TaskSet) else self._task_list.ids
+                task = self._task_list[ids.index(str(opt))]
+        elif opt is not None:
+            task = T.generate_task(self._gen_config, int(opt))
+        elif self._task_list is not None:
+            for _ in range(1000):
+                task = self._task_list[int(self.np_random.integers(len(self._task_list)))]
+                if not (self.exclude_symmetric and task.symmetry):
+                    break
+            else:
+                raise TaskError("exclude_symmetric=True but every task drawn had a symmetry annotation")
+        else:
+            for _ in range(1000):
+                task = T.generate_task(self._gen_config, int(self.np_random.integers(2**31 - 1)))
+                if not (self.exclude_symmetric and task.symmetry):
+                    break
+            else:
+                raise TaskError("exclude_symmetric=True but every generated task was symmetric")
+        if self.initializer is not None and task.initializer != self.initializer:
+            rng = np.random.default_rng(int(self.np_random.integers(2**63 - 1)))
+            x0 = T.make_initial_pose(self.initializer, task.target, rng, observed_points=_observed_target_points(task))
+            task = task.with_initial(x0, self.initializer)
+        return task
+
+    def _set_task(self, task) -> None:
+        from gizmo_gym.render import ObservationRenderer
+        from gizmo_gym.tasks.meshes import sample_surface
+
+        same_scene = self.task is not None and self._renderer is not None and self.task.task_id == task.task_id
+        self.task = task
+        if not same_scene:
+            if self._renderer is not None:
+                self._renderer.release()
+            frames = [(f.rgb, f.K, f.cam_to_world) for f in task.frames[: self.num_views + self.aux_views]]
+            self._renderer = ObservationRenderer(
+                task.scene_points, task.scene_colors, task.asset_vertices, task.asset_faces, task.asset_colors,
+                frames, image_size=self.image_size,
+            )
+            rng = np.random.default_rng(_stable_seed(task.task_id))
+            self._asset_samples = sample_surface(task.asset_vertices, task.asset_faces, self.asset_points, rng)
+            self._true_pts = np.asarray(task.object_points, dtype=np.float64)
+            self._true_tree = cKDTree(self._true_pts)
+        self._target_pts = transform_points(task.target, self._asset_samples)
+        self._target_tree = cKDTree(self._target_pts)
+        self._target_diameter = M.diameter(self._target_pts)
+
+    # ------------------------------------------------------------------ metrics
+    def evaluate(self, state: PoseState | None = None) -> dict:
+        """Every continuous metric of ``state`` (default: the current one) against the hidden target."""
+        st = self._ep.state if state is None else state
+        tgt = self.task.target
+        iou, giou = M.box_overlap_3d(st, tgt)
+        pts = transform_points(st, self._asset_samples)
+        tree = cKDTree(pts)
+        add = M.add_sb(pts, self._target_pts, tree_pred=tree, tree_gt=self._target_tree)
+        return {
+            "rotation_error_deg": float(M.rotation_error_deg(st.rotation, tgt.rotation, self.task.symmetry)),
+            "translation_error_rel": M.translation_error_rel(st.center, tgt.center, tgt.size),
+            "log_scale_error": M.log_scale_error(st.size, tgt.size),
+            "iou_3d": iou,
+            "giou_3d": giou,
+            "add_sb_m": add,
+            "add_sb_rel": add / self._target_diameter,
+            # against the TRUE object's surface (non-zero at x* when the asset is mismatched)
+            "add_sb_true_m": M.add_sb(pts, self._true_pts, tree_pred=tree, tree_gt=self._true_tree),
+        }
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._set_task(self._draw_task(options))
+        self._ep = _Episode(state=self.task.initial)
+        obs = self._observe()
+        return obs, self._info(None, True, None)
+
+    def step(self, action: str):
+        if self._ep is None:
+            raise RuntimeError("call reset() before step()")
+        if self._ep.done:
+            raise RuntimeError("the episode has ended; call reset()")
+        ep = self._ep
+        ep.turn += 1
+        parsed: Action | None = None
+        reason = None
+        next_mode = "default"
+        try:
+            parsed = parse_action(action)
+            if isinstance(parsed, UpdatePose):
+                ep.state = apply_update_pose(ep.state, parsed.rotate, parsed.translate, parsed.scale)
+            elif isinstance(parsed, PermuteAxis):
+                ep.state = apply_permute_axis(ep.state, parsed.x, parsed.z)
+            elif isinstance(parsed, SwitchObs):
+                next_mode = parsed.mode
+        except (ActionError, PoseError) as e:
+            reason = _ascii(str(e))
+        valid = reason is None
+        stopped = valid and isinstance(parsed, Stop)
+        terminated = stopped or (not valid and self.invalid_action == "terminate")
+        truncated = not terminated and ep.turn >= self.max_turns
+        if not valid:
+            ep.invalid = True
+        ep.last_error = reason
+        ep.mode = next_mode if valid else ep.mode if self.invalid_action == "reject" else "default"
+        ep.done = terminated or truncated
+        info = self._info(parsed, valid, reason)
+        reward = 0.0
+        if ep.done:
+            m = info["metrics"]
+            ok = valid and not (ep.invalid and self.invalid_action == "terminate")
+            reward = quantized_reward(m["giou_3d"], m["rotation_error_deg"], stopped=stopped, valid=ok)
+        obs = self._observe()
+        return obs, float(reward), bool(terminated), bool(truncated), info
+
+    def _info(self, parsed, valid: bool, reason: str | None) -> dict:
+        m = self.evaluate()
+        return {
+            "pose": self._ep.state.to_dict(),
+            "metrics": m,
+            "levels": {"giou": int(giou_level(m["giou_3d"])), "rotation": int(rotation_level(m["rotation_error_deg"]))},
+            "action": {"name": None if parsed is None else parsed.name, "valid": bool(valid), "reason": reason,
+                       "parsed": None if parsed is None or not valid else action_to_dict(parsed)},
+            "turn": int(self._ep.turn),
+            "turns_left": int(self.max_turns - self._ep.turn),
+            "mode": self._ep.mode,
+            "task_id": self.task.task_id,
+            "initializer": self.task.initializer,
+            "captions": list(self._last_captions),
+        }
+
+    def _observe(self) -> dict:
+        ep, task = self._ep, self.task
+        n_frames = min(len(task.frames), self.num_views + self.aux_views)
+        main = list(range(min(self.num_views, n_frames)))
+        aux = list(range(len(main), n_frames))
+        views = self._renderer.render_views(
+            ep.state, mode=ep.mode, main_frames=main, aux_frames=aux if ep.mode == "default" else [],
+            ortho_axes=self.ortho_axes,
+        )
+        S = self.image_size
+        images = np.zeros((self.max_images, S, S, 3), np.uint8)
+        valid = np.zeros(self.max_images, np.int8)
+        for i, (_, img) in enumerate(views[: self.max_images]):
+            images[i] = img
+            valid[i] = 1
+        self._last_captions = [c for c, _ in views[: self.max_images]]
+        f0 = task.frames[0] if task.frames else None
+        prompt = instruction_text(
+            category=task.category, referring_text=task.referring_text,
+            box2d=None if f0 is None else f0.box2d, turn=ep.turn, max_turns=self.max_turns,
+            captions=self._last_captions, last_error=ep.last_error, mode=ep.mode,
+        )
+        obs = {"images": images, "image_valid": valid, "prompt": _ascii(prompt)[:MAX_PROMPT_CHARS]}
+        self._last_obs = obs
+        return obs
+
+    def render(self):
+        if self.render_mode != "rgb_array" or self._last_obs is None:
+            return None
+        from gizmo_gym.render.overlay import draw_caption
+
+        imgs = [draw_caption(im.copy(), c) for im, c in zip(self._last_obs["images"], self._last_captions)]
+        cols = min(4, len(imgs))
+        rows = -(-len(imgs) // cols)
+        S = self.image_size
+        canvas = np.full((rows * S, cols * S, 3), 32, np.uint8)
+        for i, im in enumerate(imgs):
+            r, c = divmod(i, cols)
+            canvas[r * S : (r + 1) * S, c * S : (c + 1) * S] = im
+        return canvas
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.release()
+            self._renderer = None
+        super().close()
+
+    # convenience for privileged code (the expert) and tests
+    @property
+    def state(self) -> PoseState:
+        """The current pose (read-only; change it only through ``step``)."""
+        return self._ep.state
+
+
+def _ascii(s: str) -> str:
+    """Printable-ASCII form of a text (the prompt space's charset); other characters are escaped."""
+    out = s.encode("ascii", "backslashreplace").decode("ascii")
+    return "".join(ch if ch in TEXT_CHARSET else repr(ch)[1:-1] for ch in out)
+
+
+def _stable_seed(text: str) -> int:
+    import zlib
+
+    return zlib.crc32(text.encode()) & 0xFFFFFFFF
+
+
+def _observed_target_points(task) -> np.ndarray | None:
+    """World points of the target seen in the main view (depth inside the mask), for ``any6d``."""
+    from gizmo_gym.tasks.capture import backproject
+
+    if not task.frames or task.frames[0].mask is None:
+        return None
+    f = task.frames[0]
+    pts, _ = backproject(f.depth, f.K, f.cam_to_world, mask=f.mask)
+    return pts if len(pts) else None
