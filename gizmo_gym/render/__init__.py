@@ -5,12 +5,16 @@
 * :mod:`~gizmo_gym.render.camera` — ``Camera`` (pinhole, OpenCV convention, integer pixel centres) and
   ``OrthoCamera``.
 * :mod:`~gizmo_gym.render.rgbd` — ``MeshInstance`` and ``render_rgbd`` (simulated RGB-D captures).
+* :mod:`~gizmo_gym.render.observation` — ``ObservationRenderer``: every image of a GizmoAct observation.
+* :mod:`~gizmo_gym.render.splat`, :mod:`~gizmo_gym.render.overlay`, :mod:`~gizmo_gym.render.shaders` —
+  Morton order and the CPU point splat; box / gizmo / caption overlays; GLSL sources.
 
 Imports nothing from ``expert``, ``trainers`` or ``upstream``.
 """
 
 from gizmo_gym.render.camera import Camera, OrthoCamera, look_at_pose
 from gizmo_gym.render.context import get_context, release_context, renderer_info
+from gizmo_gym.render.observation import ORTHO_UP, PERMUTE_AXIS_VIEWS, RENDER_MODES, ObservationRenderer
 from gizmo_gym.render.rgbd import MeshInstance, render_rgbd
 
 __all__ = [
@@ -22,4 +26,8 @@ __all__ = [
     "renderer_info",
     "MeshInstance",
     "render_rgbd",
+    "ObservationRenderer",
+    "ORTHO_UP",
+    "PERMUTE_AXIS_VIEWS",
+    "RENDER_MODES",
 ]
