@@ -1,0 +1,160 @@
+"""Initial-pose distributions ``x0`` (paper Table 3), each a named, seeded function of the target.
+
+- ``random``: a perturbation of ``x*``: rotation by a uniformly random axis and an angle uniform in
+  ``[0, random_rot_deg]``, centre offset uniform in ``±random_trans_rel`` of the target size per local axis,
+  per-axis size factor ``exp(U(-random_log_scale, random_log_scale))``.
+- ``boxer``: a detector-like box: the target box with Gaussian centre noise (``boxer_trans_rel`` of the
+  diagonal) and log-size noise (``boxer_log_scale``), whose local frame is re-labelled by one of the 24
+  axis-aligned reorientations drawn uniformly (the box geometry stays, the size follows its axes) and then
+  turned by a small random rotation (``boxer_rot_deg``). Large rotation error, small translation and scale
+  error, like a box detector that does not know which face is the front.
+- ``any6d``: from the target's observed points (depth + mask of the main view, back-projected): centre =
+  centroid, local axes = PCA axes in decreasing variance (right-handed), size = the
+  ``any6d_pct``-to-``(100 - any6d_pct)`` percentile range along each axis. The PCA frame's sign and order
+  are whatever the data gives; nothing is fixed up with the ground truth.
+- ``sam3d``: small local residuals: rotation by ``|N(0, sam3d_rot_deg)|`` about a random axis, centre
+  ``N(0, sam3d_trans_rel)`` of the size per local axis, log-size ``N(0, sam3d_log_scale)`` per axis.
+
+Every result is clipped into the pose bounds of ``gizmo_gym.pose`` (sizes in ``[SIZE_MIN_M, SIZE_MAX_M]``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from gizmo_gym.errors import TaskError
+from gizmo_gym.pose import AXIS_PERMUTATIONS, SIZE_MAX_M, SIZE_MIN_M, PoseState, orthonormalize, permutation_matrix
+
+__all__ = ["INITIALIZERS", "InitializerConfig", "make_initial_pose", "random_rotation", "axis_angle_matrix"]
+
+#: Names accepted by ``make_initial_pose``.
+INITIALIZERS: tuple[str, ...] = ("random", "boxer", "any6d", "sam3d")
+
+
+@dataclass
+class InitializerConfig:
+    """Ranges of the four initial-pose distributions (see the module docstring for their use).
+
+    Attributes:
+        random_rot_deg: ``random``: maximum rotation angle (degrees).
+        random_trans_rel: ``random``: maximum centre offset per local axis, in units of the target size.
+        random_log_scale: ``random``: maximum ``|log|`` of the per-axis size factor.
+        boxer_rot_deg: ``boxer``: std of the small rotation after the axis re-labelling (degrees).
+        boxer_trans_rel: ``boxer``: std of the centre noise per world axis, in units of the target diagonal.
+        boxer_log_scale: ``boxer``: std of the per-axis log-size noise.
+        any6d_pct: ``any6d``: percentile clipped at each end when measuring extents.
+        any6d_min_points: ``any6d``: fewest observed points it accepts.
+        sam3d_rot_deg: ``sam3d``: std of the rotation angle (degrees).
+        sam3d_trans_rel: ``sam3d``: std of the centre offset per local axis, in units of the target size.
+        sam3d_log_scale: ``sam3d``: std of the per-axis log-size residual.
+    """
+
+    random_rot_deg: float = 180.0
+    random_trans_rel: float = 0.5
+    random_log_scale: float = 0.4
+    boxer_rot_deg: float = 5.0
+    boxer_trans_rel: float = 0.05
+    boxer_log_scale: float = 0.08
+    any6d_pct: float = 2.0
+    any6d_min_points: int = 10
+    sam3d_rot_deg: float = 6.0
+    sam3d_trans_rel: float = 0.05
+    sam3d_log_scale: float = 0.05
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "InitializerConfig":
+        d = dict(d or {})
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise TaskError(f"initializer_config: unknown keys {sorted(unknown)}")
+        return cls(**d)
+
+
+def axis_angle_matrix(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """Rodrigues' rotation about unit ``axis`` by ``angle_rad``."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle_rad) * k + (1 - np.cos(angle_rad)) * (k @ k)
+
+
+def _random_axis(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A rotation drawn uniformly from SO(3) (normalised quaternion)."""
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _pose(center, rotation, size) -> PoseState:
+    return PoseState(center=center, rotation=orthonormalize(rotation), size=np.clip(size, SIZE_MIN_M, SIZE_MAX_M))
+
+
+def make_initial_pose(name: str, target: PoseState, rng: np.random.Generator, *, observed_points: np.ndarray | None = None,
+                      config: InitializerConfig | None = None) -> PoseState:
+    """Draw ``x0`` from the initializer ``name``.
+
+    Args:
+        name: one of ``INITIALIZERS``.
+        target: the hidden target ``x*`` (unused by ``any6d``).
+        rng: the random generator (the only source of randomness).
+        observed_points: (N, 3) world points of the target seen in the main view (depth inside the mask);
+            required by ``any6d``, ignored by the others.
+        config: ranges; defaults to ``InitializerConfig()``.
+
+    Raises:
+        TaskError: unknown ``name``, or ``any6d`` without enough observed points.
+
+    Example:
+        >>> t = PoseState(center=[0, 0, 1], rotation=np.eye(3), size=[0.1, 0.2, 0.3])
+        >>> x0 = make_initial_pose("sam3d", t, np.random.default_rng(0))
+        >>> bool(np.linalg.norm(x0.center - t.center) < 0.1)
+        True
+    """
+    cfg = config or InitializerConfig()
+    s, r, p = target.size, target.rotation, target.center
+    if name == "random":
+        q = axis_angle_matrix(_random_axis(rng), np.deg2rad(rng.uniform(0, cfg.random_rot_deg)))
+        dp = rng.uniform(-cfg.random_trans_rel, cfg.random_trans_rel, 3) * s
+        ds = np.exp(rng.uniform(-cfg.random_log_scale, cfg.random_log_scale, 3))
+        return _pose(p + r @ dp, r @ q, s * ds)
+    if name == "boxer":
+        ex, ez = AXIS_PERMUTATIONS[rng.integers(len(AXIS_PERMUTATIONS))]
+        m = permutation_matrix(ex, ez)
+        size = np.abs(m.T) @ s  # the same box, described in the re-labelled axes
+        q = axis_angle_matrix(_random_axis(rng), np.deg2rad(abs(rng.normal(0, cfg.boxer_rot_deg))))
+        center = p + rng.normal(0, cfg.boxer_trans_rel, 3) * target.diagonal
+        size = size * np.exp(rng.normal(0, cfg.boxer_log_scale, 3))
+        return _pose(center, q @ r @ m, size)
+    if name == "any6d":
+        if observed_points is None or len(observed_points) < cfg.any6d_min_points:
+            n = 0 if observed_points is None else len(observed_points)
+            raise TaskError(f"observed_points: any6d needs at least {cfg.any6d_min_points} observed points of the target, got {n}")
+        pts = np.asarray(observed_points, dtype=np.float64)
+        c = pts.mean(0)
+        cov = np.cov((pts - c).T)
+        evals, evecs = np.linalg.eigh(cov)
+        axes = evecs[:, ::-1].copy()  # decreasing variance
+        if np.linalg.det(axes) < 0:
+            axes[:, 2] *= -1
+        local = (pts - c) @ axes
+        lo = np.percentile(local, cfg.any6d_pct, axis=0)
+        hi = np.percentile(local, 100 - cfg.any6d_pct, axis=0)
+        return _pose(c, axes, hi - lo)
+    if name == "sam3d":
+        q = axis_angle_matrix(_random_axis(rng), np.deg2rad(abs(rng.normal(0, cfg.sam3d_rot_deg))))
+        dp = rng.normal(0, cfg.sam3d_trans_rel, 3) * s
+        ds = np.exp(rng.normal(0, cfg.sam3d_log_scale, 3))
+        return _pose(p + r @ dp, r @ q, s * ds)
+    raise TaskError(f"initializer: unknown name {name!r}; expected one of {list(INITIALIZERS)}")
