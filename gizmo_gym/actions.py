@@ -39,6 +39,7 @@ __all__ = [
     "parse_action",
     "format_action",
     "action_to_dict",
+    "apply_action",
 ]
 
 ACTION_NAMES = ("update_pose", "permute_axis", "switch_obs", "stop")
@@ -281,3 +282,14 @@ def action_to_dict(action: Action) -> dict:
     if isinstance(action, SwitchObs):
         return {"name": action.name, "mode": action.mode}
     return {"name": action.name}
+
+
+def apply_action(state: _pose.PoseState, action: Action) -> _pose.PoseState:
+    """The state after a parsed action: Eq. 5 for ``update_pose``, Eq. 6 for ``permute_axis``, unchanged
+    for ``switch_obs`` and ``stop``. Raises ``PoseError`` when the result would leave the size bounds.
+    The env's ``step`` and every pose-level simulation (the expert's injection check) call this."""
+    if isinstance(action, UpdatePose):
+        return _pose.apply_update_pose(state, action.rotate, action.translate, action.scale)
+    if isinstance(action, PermuteAxis):
+        return _pose.apply_permute_axis(state, action.x, action.z)
+    return state

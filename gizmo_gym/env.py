@@ -18,10 +18,10 @@ from gymnasium import spaces
 from scipy.spatial import cKDTree
 
 from gizmo_gym import metrics as M
-from gizmo_gym.actions import MAX_ACTION_CHARS, Action, ActionError, PermuteAxis, Stop, SwitchObs, UpdatePose, action_to_dict, parse_action
+from gizmo_gym.actions import MAX_ACTION_CHARS, Action, ActionError, Stop, SwitchObs, action_to_dict, apply_action, parse_action
 from gizmo_gym.conversation import instruction_text
 from gizmo_gym.errors import PoseError, TaskError
-from gizmo_gym.pose import PoseState, apply_permute_axis, apply_update_pose, transform_points
+from gizmo_gym.pose import PoseState, transform_points
 from gizmo_gym.rewards import giou_level, quantized_reward, rotation_level
 
 __all__ = ["GizmoPlacementEnv", "TEXT_CHARSET", "MAX_PROMPT_CHARS"]
@@ -255,11 +255,8 @@ class GizmoPlacementEnv(gym.Env):
         next_mode = "default"
         try:
             parsed = parse_action(action)
-            if isinstance(parsed, UpdatePose):
-                ep.state = apply_update_pose(ep.state, parsed.rotate, parsed.translate, parsed.scale)
-            elif isinstance(parsed, PermuteAxis):
-                ep.state = apply_permute_axis(ep.state, parsed.x, parsed.z)
-            elif isinstance(parsed, SwitchObs):
+            ep.state = apply_action(ep.state, parsed)
+            if isinstance(parsed, SwitchObs):
                 next_mode = parsed.mode
         except (ActionError, PoseError) as e:
             reason = _ascii(str(e))
