@@ -102,6 +102,13 @@ class Generation:
     """Whether the model ended the turn itself (end-of-turn token) rather than hitting the token cap."""
 
 
+def encode_text(processor, text: str, images: list) -> list[int]:
+    """Token ids of rendered chat text whose image placeholders are expanded for ``images`` (in order)."""
+    if images:
+        return processor(text=[text], images=list(images), add_special_tokens=False)["input_ids"][0]
+    return processor.tokenizer(text, add_special_tokens=False)["input_ids"]
+
+
 def _image_inputs(processor, images: list, cache: dict | None):
     """Pixel rows and grid of a list of images, memoised per image object in ``cache``."""
     import torch
@@ -241,14 +248,15 @@ class VLMPolicy(Policy):
             torch.manual_seed(self.seed if seed is None else seed)
             random.seed(self.seed if seed is None else seed)
 
-    def context_ids(self, messages: list[dict]) -> list[int]:
-        """Token ids of a conversation rendered with the chat template plus the assistant generation prompt."""
+    def context_ids(self, messages: list[dict], images: list) -> list[int]:
+        """Token ids of a conversation rendered with the chat template plus the assistant generation prompt,
+        each image placeholder expanded to the image's token count."""
         text = self.processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
-        return self.processor.tokenizer(text, add_special_tokens=False)["input_ids"]
+        return encode_text(self.processor, text, images)
 
     def generate(self, observations: Sequence[PolicyInput]) -> list[Generation]:
         """Generate one turn for each conversation (token ids, sampler log-probs, text)."""
-        contexts = [self.context_ids(o.messages) for o in observations]
+        contexts = [self.context_ids(o.messages, list(o.images)) for o in observations]
         return generate_turns(self.model, self.processor, contexts, [list(o.images) for o in observations],
                               self.max_new_tokens, self.do_sample, self.temperature, self.top_p,
                               image_cache=self._image_cache)
