@@ -3,11 +3,12 @@
 - ``random``: a perturbation of ``x*``: rotation by a uniformly random axis and an angle uniform in
   ``[0, random_rot_deg]``, centre offset uniform in ``±random_trans_rel`` of the target size per local axis,
   per-axis size factor ``exp(U(-random_log_scale, random_log_scale))``.
-- ``boxer``: a detector-like box: the target box with Gaussian centre noise (``boxer_trans_rel`` of the
-  diagonal) and log-size noise (``boxer_log_scale``), whose local frame is re-labelled by one of the 24
-  axis-aligned reorientations drawn uniformly (the box geometry stays, the size follows its axes) and then
-  turned by a small random rotation (``boxer_rot_deg``). Large rotation error, small translation and scale
-  error, like a box detector that does not know which face is the front.
+- ``boxer``: a detector-like box: the target with Gaussian centre noise (``boxer_trans_rel`` of the
+  diagonal) and per-axis log-size noise (``boxer_log_scale``), with a random local rotation: the frame is
+  turned by one of the 24 axis-aligned reorientations ``M`` drawn uniformly (``R = R* M``; the size stays on
+  the local axes, as ``permute_axis`` keeps it) and then by a small random rotation (``boxer_rot_deg``).
+  Large rotation error (one ``permute_axis`` away from small), small translation and scale error, like a
+  box detector that does not know which face of the object is its front.
 - ``any6d``: from the target's observed points (depth + mask of the main view, back-projected): centre =
   centroid, local axes = PCA axes in decreasing variance (right-handed), size = the
   ``any6d_pct``-to-``(100 - any6d_pct)`` percentile range along each axis. The PCA frame's sign and order
@@ -132,10 +133,9 @@ def make_initial_pose(name: str, target: PoseState, rng: np.random.Generator, *,
     if name == "boxer":
         ex, ez = AXIS_PERMUTATIONS[rng.integers(len(AXIS_PERMUTATIONS))]
         m = permutation_matrix(ex, ez)
-        size = np.abs(m.T) @ s  # the same box, described in the re-labelled axes
         q = axis_angle_matrix(_random_axis(rng), np.deg2rad(abs(rng.normal(0, cfg.boxer_rot_deg))))
         center = p + rng.normal(0, cfg.boxer_trans_rel, 3) * target.diagonal
-        size = size * np.exp(rng.normal(0, cfg.boxer_log_scale, 3))
+        size = s * np.exp(rng.normal(0, cfg.boxer_log_scale, 3))
         return _pose(center, q @ r @ m, size)
     if name == "any6d":
         if observed_points is None or len(observed_points) < cfg.any6d_min_points:
