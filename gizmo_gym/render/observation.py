@@ -171,6 +171,9 @@ class ObservationRenderer:
             vcol = np.broadcast_to(np.asarray(asset_color, dtype=np.float32) / 255.0, verts.shape)
         self._asset_vbo_data = np.hstack([verts.astype(np.float32), vcol, np.zeros((len(verts), 1), np.float32)])
         self._asset_faces = np.ascontiguousarray(faces, dtype=np.int32)
+        # fewer varyings make llvmpipe's triangle setup cheaper: a uniform colour when there are no vertex colours
+        self._mesh_program = "mesh_obs_vc" if asset_vertex_colors is not None else "mesh_obs_uc"
+        self._asset_color = tuple(float(c) / 255.0 for c in np.asarray(asset_color, dtype=np.float64).reshape(3))
         self.cull_back_faces = _is_closed_outward(verts, faces) if cull_back_faces is None else bool(cull_back_faces)
 
         self.frames: list[tuple[Camera, tuple[int, int, int, int], np.ndarray]] = []
@@ -194,6 +197,7 @@ class ObservationRenderer:
         self.ortho_margin, self.crop_margin = float(ortho_margin), float(crop_margin)
         self.cache_static_layers = bool(cache_static_layers)
         self._cloud_splat = cloud_splat
+        self._bg_rgba = np.array(list(np.asarray(background, dtype=np.uint8)) + [255], dtype=np.uint8)
         self._gpu: dict | None = None
         self._gen = -1
         self._asset_view_cache: tuple[bytes, list] | None = None
@@ -205,12 +209,11 @@ class ObservationRenderer:
         ctx = get_context()
         S = self.image_size
         gpu: dict = {"ctx": ctx}
-        mesh = program("mesh")
+        mesh = program(self._mesh_program)
         gpu["asset_vbo"] = ctx.buffer(self._asset_vbo_data.tobytes())
         gpu["asset_ibo"] = ctx.buffer(self._asset_faces.tobytes())
-        gpu["asset_vao"] = ctx.vertex_array(
-            mesh, [(gpu["asset_vbo"], "3f 3f 1f", "in_pos", "in_color", "in_id")], index_buffer=gpu["asset_ibo"], index_element_size=4
-        )
+        layout = [(gpu["asset_vbo"], "3f 3f 4x", "in_pos", "in_color")] if self._mesh_program == "mesh_obs_vc" else [(gpu["asset_vbo"], "3f 16x", "in_pos")]
+        gpu["asset_vao"] = ctx.vertex_array(mesh, layout, index_buffer=gpu["asset_ibo"], index_element_size=4)
         gpu["quad_vbo"] = ctx.buffer(_QUAD.tobytes())
         gpu["layer_vao"] = ctx.vertex_array(program("layer"), [(gpu["quad_vbo"], "2f", "in_ndc")])
         gpu["flat_vbo"] = ctx.buffer(reserve=4096 * 20, dynamic=True)
@@ -238,19 +241,24 @@ class ObservationRenderer:
         for t in (color, depth):
             t.filter = (0x2600, 0x2600)  # NEAREST
         fbo = ctx.framebuffer(color_attachments=[color, depth], depth_attachment=gpu["layer_fbo_depth"]) if gpu["splat"] == "gl" else None
-        return color, depth, fbo
+        # [colour texture, camera-z texture, its framebuffer (GL path), the tile's ready-made RGBA bytes
+        # with the background filled in (CPU path: written straight into the output framebuffer)]
+        return [color, depth, fbo, None]
 
     def _fill_layer(self, gpu, layer, camera, indices=None) -> None:
-        color, depth, fbo = layer
-        if len(self._points) == 0 or (indices is not None and len(indices) == 0):
-            color.write(np.zeros((self.image_size, self.image_size, 4), np.uint8).tobytes())
-            depth.write(np.zeros((self.image_size, self.image_size), np.float32).tobytes())
-            return
-        if gpu["splat"] == "cpu":
-            c, d = splat_points(self._points, self._colors, camera, indices=indices, point_radius=self.point_radius, gl_rows=True)
+        color, depth, fbo = layer[:3]
+        S = self.image_size
+        if gpu["splat"] == "cpu" or len(self._points) == 0 or (indices is not None and len(indices) == 0):
+            if len(self._points) == 0 or (indices is not None and len(indices) == 0):
+                c, d = np.zeros((S, S, 4), np.uint8), np.zeros((S, S), np.float32)
+            else:
+                c, d = splat_points(self._points, self._colors, camera, indices=indices, point_radius=self.point_radius, gl_rows=True)
             color.write(c.tobytes())
             depth.write(d.tobytes())
+            c[d == 0] = self._bg_rgba
+            layer[3] = c.tobytes()
             return
+        layer[3] = None
         import moderngl
 
         ctx = gpu["ctx"]
@@ -290,7 +298,7 @@ class ObservationRenderer:
         if fbo is None:
             ctx, S = gpu["ctx"], self.image_size
             fbo = gpu["fbos"][n_tiles] = ctx.framebuffer(
-                color_attachments=[ctx.renderbuffer((S * n_tiles, S), 4)], depth_attachment=ctx.depth_renderbuffer((S * n_tiles, S))
+                color_attachments=[ctx.texture((S * n_tiles, S), 4)], depth_attachment=ctx.depth_renderbuffer((S * n_tiles, S))
             )
         return fbo
 
@@ -420,7 +428,9 @@ class ObservationRenderer:
             bg = self._options["background"]
             fbo.viewport = (0, 0, S * len(tiles), S)
             fbo.clear(float(bg[0]), float(bg[1]), float(bg[2]), 1.0, depth=1.0)
-            mesh, lay, flat = program("mesh"), program("layer"), program("flat2d")
+            mesh, lay, flat = program(self._mesh_program), program("layer"), program("flat2d")
+            if self._mesh_program == "mesh_obs_uc":
+                mesh["u_color"].value = self._asset_color
             model = st.matrix()
             mesh["u_ambient"].value = 0.35
             mesh["u_light_cam"].value = tuple(float(x) for x in DEFAULT_LIGHT_CAM)
@@ -436,11 +446,18 @@ class ObservationRenderer:
             ctx.cull_face = "back"
             for i, (t, layer) in enumerate(zip(tiles, layers)):
                 fbo.viewport = (i * S, 0, S, S)
-                ctx.enable(moderngl.DEPTH_TEST)
-                ctx.depth_func = "<"
                 if layer is not None:
                     layer[0].use(0)
                     layer[1].use(1)
+                    # the cloud (or background) first, without depth: the asset pass then decides per pixel
+                    if layer[3] is not None:
+                        fbo.color_attachments[0].write(layer[3], viewport=(i * S, 0, S, S))
+                    else:
+                        ctx.disable(moderngl.DEPTH_TEST)
+                        lay["u_tile_origin"].value = (i * S, 0)
+                        gpu["layer_vao"].render(moderngl.TRIANGLES)
+                ctx.enable(moderngl.DEPTH_TEST)
+                ctx.depth_func = "<"
                 mv = t.camera.world_to_cam @ model
                 mesh["u_mvp"].write((t.camera.gl_projection() @ mv).T.astype("f4").tobytes())
                 mesh["u_mv"].write(mv.T.astype("f4").tobytes())
@@ -451,9 +468,6 @@ class ObservationRenderer:
                     ctx.enable(moderngl.CULL_FACE)
                 gpu["asset_vao"].render(moderngl.TRIANGLES)
                 ctx.disable(moderngl.CULL_FACE)
-                if layer is not None:
-                    lay["u_tile_origin"].value = (i * S, 0)
-                    gpu["layer_vao"].render(moderngl.TRIANGLES)
                 ctx.disable(moderngl.DEPTH_TEST)
                 bv, bc = box_overlay(st, t.camera)
                 gv, gc, labels = gizmo_overlay(st, t.camera, t.gizmo_len)
@@ -498,7 +512,7 @@ class ObservationRenderer:
             return
         objs = [gpu.get(k) for k in ("asset_vao", "asset_vbo", "asset_ibo", "layer_vao", "quad_vbo", "flat_vao", "flat_vbo", "pts_vao", "pts_vbo", "col_vbo", "layer_fbo_depth")]
         for layer in list(gpu["frame_layers"].values()) + gpu["scratch_layers"]:
-            objs.extend(layer)
+            objs.extend(layer[:3])
         for fbo in gpu["fbos"].values():
             objs.extend([*fbo.color_attachments, fbo.depth_attachment, fbo])
         for o in objs:

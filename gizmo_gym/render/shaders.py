@@ -4,8 +4,9 @@
   any indexed mesh, two-sided), camera-frame depth and an object id in extra colour attachments, and the
   occlusion cue: when a point-cloud layer is bound, a fragment lying behind the cloud depth of its pixel
   shows the cloud colour under a semi-transparent green layer instead of the asset.
-* ``LAYER``: a full-viewport pass that copies a point-cloud layer (colour + camera depth textures) into
-  the framebuffer wherever no asset was drawn.
+* ``LAYER``: a full-viewport pass, drawn before the asset without depth test, that copies a point-cloud
+  layer (colour + camera depth textures) into the framebuffer (the GL-points path; the CPU path writes
+  the splatted tile into the framebuffer's colour texture directly).
 * ``POINTS``: the cloud as GL_POINTS squares into a layer (the GPU path and the benchmark baseline).
 * ``FLAT2D``: screen-space triangles in pixel units, for the box wireframe and the gizmo overlay.
 """
@@ -95,7 +96,6 @@ void main() {
     f_color = cz > 0.0 ? vec4(texelFetch(u_layer_color, px, 0).rgb, 1.0) : vec4(u_background, 1.0);
     f_z = cz;
     f_id = 0.0;
-    gl_FragDepth = 0.99999;   // behind every asset fragment: fills only the pixels the asset left empty
 }
 """
 
@@ -158,7 +158,20 @@ void main() {
 }
 """
 
+def _obs_variant(src: str, vertex_colors: bool) -> str:
+    """The mesh shader for observations: no id output, and no colour varying without vertex colours."""
+    out = src.replace("flat out float v_id;", "").replace("v_id = in_id;", "").replace("flat in float v_id;", "")
+    out = out.replace("layout(location = 1) out float f_z;", "").replace("layout(location = 2) out float f_id;", "")
+    out = out.replace("    f_z = v_cam.z;\n    f_id = v_id + 1.0;\n", "")
+    if not vertex_colors:
+        out = out.replace("in vec3 in_color;", "uniform vec3 u_color;").replace("out vec3 v_color;", "").replace("v_color = in_color;", "")
+        out = out.replace("in vec3 v_color;", "uniform vec3 u_color;").replace("v_color *", "u_color *")
+    return out
+
+
 _SOURCES = {
+    "mesh_obs_vc": (_obs_variant(MESH_VS, True), _obs_variant(MESH_FS, True)),
+    "mesh_obs_uc": (_obs_variant(MESH_VS, False), _obs_variant(MESH_FS, False)),
     "mesh": (MESH_VS, MESH_FS),
     "layer": (LAYER_VS, LAYER_FS),
     "points": (POINTS_VS, POINTS_FS),
@@ -167,7 +180,8 @@ _SOURCES = {
 
 
 def program(name: str):
-    """The compiled program ``name`` ("mesh", "layer", "points", "flat2d") on the current context."""
+    """The compiled program ``name`` on the current context: "mesh", "mesh_obs_vc" / "mesh_obs_uc"
+    (observation variants with / without vertex colours), "layer", "points", "flat2d"."""
     cache = context_cache().setdefault("programs", {})
     prog = cache.get(name)
     if prog is None:
