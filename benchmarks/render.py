@@ -99,7 +99,6 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
 
     pts, cols, (av, af, ac), frames, target = build_scene(args.points)
-    spacing = None
     fast = ObservationRenderer(pts, cols, av, af, ac, frames, args.size)
     radius = fast.point_radius  # the baseline splats the same point size
     print(f"renderer: {renderer_info()['GL_RENDERER']}; cloud {len(pts)} points, asset {len(af)} triangles, "

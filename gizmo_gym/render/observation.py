@@ -409,7 +409,6 @@ class ObservationRenderer:
             else:
                 if crop is None and len(self._points):
                     pad = self.crop_margin * float(st.size.max())
-                    w2l = np.eye(4)[:3]
                     w2l = np.hstack([st.rotation.T, (-st.rotation.T @ st.center)[:, None]])
                     crop = crop_indices(self._points, w2l, 0.5 * st.size + pad)
                 while len(gpu["scratch_layers"]) <= scratch_i:
