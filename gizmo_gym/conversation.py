@@ -57,7 +57,7 @@ def instruction_text(
     target = f"Target: {category}" + (f" - {referring_text}" if referring_text else "")
     if box2d is not None:
         x1, y1, x2, y2 = (int(round(float(v))) for v in box2d)
-        target += f"; 2D box in main 1 input: [{x1}, {y1}, {x2}, {y2}]"
+        target += f"; its 2D box in the first input image: [{x1}, {y1}, {x2}, {y2}] (pixels x1, y1, x2, y2)"
     lines.append(target + ".")
     if last_error:
         lines.append(f"Your last action was rejected: {last_error}")

@@ -269,13 +269,13 @@ class GizmoPlacementEnv(gym.Env):
         ep.last_error = reason
         ep.mode = next_mode if valid else ep.mode if self.invalid_action == "reject" else "default"
         ep.done = terminated or truncated
+        obs = self._observe()
         info = self._info(parsed, valid, reason)
         reward = 0.0
         if ep.done:
             m = info["metrics"]
             ok = valid and not (ep.invalid and self.invalid_action == "terminate")
             reward = quantized_reward(m["giou_3d"], m["rotation_error_deg"], stopped=stopped, valid=ok)
-        obs = self._observe()
         return obs, float(reward), bool(terminated), bool(truncated), info
 
     def _info(self, parsed, valid: bool, reason: str | None) -> dict:
@@ -323,9 +323,7 @@ class GizmoPlacementEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array" or self._last_obs is None:
             return None
-        from gizmo_gym.render.overlay import draw_caption
-
-        imgs = [draw_caption(im.copy(), c) for im, c in zip(self._last_obs["images"], self._last_captions)]
+        imgs = self._last_obs["images"][: len(self._last_captions)]  # captions are drawn in by the renderer
         cols = min(4, len(imgs))
         rows = -(-len(imgs) // cols)
         S = self.image_size
