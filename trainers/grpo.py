@@ -165,6 +165,9 @@ class GRPORunConfig:
     """``none``, ``tensorboard``, ``wandb``, ``trackio``."""
     seed: int = 0
     """Seed of task draws, sampling and initialisation."""
+    init_sft_config: str | None = None
+    """When ``model`` is a local path that does not exist yet, first run ``trainers.sft`` with this YAML (whose
+    ``output_dir``/final must be ``model``); lets the CPU demo run from a fresh clone."""
 
     def __post_init__(self):
         if self.num_generations < 2:
@@ -286,8 +289,13 @@ def _trainer_class():
             proc = self.processing_class
             envs = self._envs(len(seeds) * K)
             rollouts = []
+            task = None
             for i, env in enumerate(envs):
-                obs, _ = env.reset(seed=int(seeds[i // K]))
+                if i % K == 0:  # the group's task and initial pose come from its seed ...
+                    obs, _ = env.reset(seed=int(seeds[i // K]))
+                    task = env.unwrapped.task
+                else:  # ... and are shared by its K rollouts (no regeneration)
+                    obs, _ = env.reset(seed=int(seeds[i // K]), options={"task": task})
                 conv = build_conversation([obs], [])
                 text = proc.apply_chat_template(conv["messages"], tokenize=False, add_generation_prompt=True)
                 ids = encode_text(proc, text, conv["images"])
@@ -530,6 +538,14 @@ def build_trainer(cfg: GRPORunConfig, model=None, processor=None, env_factory=No
 def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> dict:
     """Run GRPO end to end; returns the summary written to ``output_dir/metrics.json``."""
     t0 = time.perf_counter()
+    if model is None and cfg.init_sft_config and not Path(cfg.model).exists():
+        from trainers import sft
+
+        sft_cfg = load_config(cfg.init_sft_config, sft.SFTRunConfig)
+        if Path(sft_cfg.output_dir, "final") != Path(cfg.model):
+            raise ConfigError(f"init_sft_config writes {sft_cfg.output_dir}/final, but model is {cfg.model}")
+        print(f"== {cfg.model} missing: SFT warm start with {cfg.init_sft_config}")
+        sft.train(sft_cfg)
     trainer = build_trainer(cfg, model=model, processor=processor, env_factory=env_factory)
     n_train = sum(p.numel() for p in trainer.model.parameters() if p.requires_grad)
     print(f"== trainers.grpo: {cfg.model} | trainable {n_train:,} parameters | "

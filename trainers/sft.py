@@ -14,13 +14,13 @@ Phases, in order: config → model + processor → dataset → trainer → train
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from trainers.config import ConfigError, load_config, to_dict
+from trainers.warmup import ScriptedWarmup
 
 DEFAULT_LORA_TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
 
@@ -108,6 +108,9 @@ class SFTRunConfig:
     """``none``, ``tensorboard``, ``wandb``, ``trackio``."""
     seed: int = 0
     """Seed of initialisation order, shuffling and dropout."""
+    scripted_warmup: ScriptedWarmup | None = None
+    """CPU demo only: when ``dataset`` does not exist, record this scripted warm-up set from the env into it
+    (:mod:`trainers.warmup`); real runs point ``dataset`` at ``expert.generate`` output instead."""
 
 
 def _sft_trainer_class():
@@ -208,6 +211,11 @@ def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
     The model and processor are saved to ``output_dir/final`` and the summary to ``output_dir/metrics.json``.
     """
     t0 = time.perf_counter()
+    if train_dataset is None and cfg.scripted_warmup is not None and not Path(cfg.dataset).exists():
+        from trainers.warmup import scripted_warmup_dataset
+
+        print(f"== recording {cfg.scripted_warmup.episodes} scripted warm-up episodes into {cfg.dataset}")
+        scripted_warmup_dataset(cfg.scripted_warmup).save_to_disk(cfg.dataset)
     trainer = build_trainer(cfg, train_dataset=train_dataset)
     model = trainer.model
     n_train = sum(p.numel() for p in model.parameters() if p.requires_grad)

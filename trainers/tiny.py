@@ -13,8 +13,9 @@ same way a hub checkpoint such as ``Qwen/Qwen2.5-VL-3B-Instruct`` loads. Nothing
   this module registers it with ``AutoProcessor`` so that a saved directory loads by class name
   (``trainers.models.load_processor`` imports it for you).
 
-The tokenizer's training corpus is a vocabulary list (tag names, JSON keys, signed axis names, digits,
-instruction words), not a grammar: action texts are written and parsed only by ``gizmo_gym.actions``.
+The tokenizer's training corpus is the env's system prompt and instruction texts (``gizmo_gym.conversation``)
+plus tag/JSON-shaped lines for vocabulary coverage — not a grammar: action texts are written and parsed only by
+``gizmo_gym.actions``.
 """
 
 from __future__ import annotations
@@ -74,10 +75,19 @@ _CORPUS_WORDS = (
 
 def _tokenizer_corpus(n_lines: int = 3000, seed: int = 0) -> list[str]:
     """Lines of tag/JSON-shaped text and instruction words for BPE training (vocabulary coverage only)."""
+    from gizmo_gym.conversation import SYSTEM_PROMPT, instruction_text
+
     rng = random.Random(seed)
     tags = ["update_pose", "switch_obs", "permute_axis", "stop"]
     axes = ["x", "y", "z", "-x", "-y", "-z"]
-    lines = [_CORPUS_WORDS]
+    # the env's own texts, so that the tiny model's prompts are short (a few hundred tokens, not thousands)
+    lines = [_CORPUS_WORDS] + [SYSTEM_PROMPT] * 50
+    for t in range(12):
+        lines.append(instruction_text(category="object", referring_text="the object on the table",
+                                      box2d=(rng.randint(0, 200), rng.randint(0, 200), rng.randint(0, 320),
+                                             rng.randint(0, 240)), turn=t, max_turns=12,
+                                      captions=["main 0: input", "main 0: render", "ortho +x | right +y, up +z"],
+                                      last_error="invalid JSON" if t % 3 == 0 else None))
     for _ in range(n_lines):
         tag = rng.choice(tags)
         fields = {}

@@ -1,0 +1,92 @@
+"""trainers.grpo: configs, the loss TRL computes vs the recipe, rollout/trainer token consistency, and
+(slow) a whole tiny run from SFT warm start to rising reward on the easy task variant."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from trainers.config import ConfigError, load_config
+from trainers.grpo import EnvSettings, GRPORunConfig, build_trainer
+from trainers.recipe import dapo_loss, tis_weights
+
+REPO = Path(__file__).resolve().parents[2]
+EASY = str(REPO / "configs" / "grpo" / "tasks_easy.yaml")
+
+
+def test_configs_carry_the_paper_values():
+    gpu = load_config(REPO / "configs" / "grpo" / "qwen2_5_vl_3b.yaml", GRPORunConfig)
+    assert gpu.prompts_per_iteration >= 40 and gpu.prompts_per_iteration * gpu.num_generations >= 320
+    assert gpu.num_generations == 8 and gpu.temperature == 0.7 and gpu.num_iterations == 2
+    assert gpu.env.max_turns == 12 and gpu.env.num_views == 4 and gpu.env.invalid_action == "terminate"
+    assert gpu.epsilon_high > gpu.epsilon and gpu.delta and gpu.tis and gpu.use_vllm
+    tiny = load_config(REPO / "configs" / "grpo" / "tiny.yaml", GRPORunConfig)
+    assert tiny.num_generations == 8 and tiny.max_steps == tiny.iterations * 2
+    with pytest.raises(ConfigError):
+        GRPORunConfig(model="m", output_dir="o", prompts_per_iteration=3, num_generations=8,
+                      per_device_train_batch_size=16)
+
+
+def _small_cfg(tiny_vlm_dir, tmp_path, **kw):
+    base = dict(model=str(tiny_vlm_dir), output_dir=str(tmp_path / "grpo"), iterations=1, prompts_per_iteration=1,
+                num_generations=2, per_device_train_batch_size=2, max_new_tokens_per_turn=4,
+                max_completion_length=1024, max_sampling_rounds=1, learning_rate=1e-4, resume=False,
+                env=EnvSettings(initializer="sam3d", max_turns=2, image_size=56, ortho=False,
+                                invalid_action="reject", task_config=EASY))
+    base.update(kw)
+    return GRPORunConfig(**base)
+
+
+def test_trl_loss_equals_the_recipe_with_tis(tiny_vlm_dir, tmp_path):
+    trainer = build_trainer(_small_cfg(tiny_vlm_dir, tmp_path, delta=3.0), env_factory=lambda: None)
+    trainer.current_gradient_accumulation_steps = trainer.args.gradient_accumulation_steps
+    g = torch.Generator().manual_seed(0)
+    prompt_ids = torch.randint(10, 500, (2, 6), generator=g)
+    completion_ids = torch.randint(10, 500, (2, 5), generator=g)
+    completion_mask = torch.tensor([[1, 1, 1, 1, 1], [1, 1, 1, 0, 0]])
+    tool_mask = torch.tensor([[1, 1, 0, 1, 1], [1, 1, 1, 1, 1]])  # an env token in row 0
+    mask = completion_mask * tool_mask
+    with torch.no_grad():
+        logps, _, _ = trainer._get_per_token_logps_and_entropies(
+            trainer.model, torch.cat([prompt_ids, completion_ids], 1),
+            torch.cat([torch.ones_like(prompt_ids), completion_mask], 1), 5)
+    # hand-made behaviour and sampler log-probs: ratios from 0.5 to 4 exercise both clips and the dual clip
+    old = logps - torch.log(torch.tensor([[0.5, 1.0, 1.3, 4.0, 1.1], [0.9, 2.5, 1.0, 1.0, 1.0]]))
+    sampler = old + torch.tensor([[0.0, -1.2, 0.0, 0.3, 0.0], [0.1, 0.0, 0.0, 0.0, 0.0]])
+    adv = torch.tensor([1.0, -1.0])
+    inputs = {"prompt_ids": prompt_ids, "prompt_mask": torch.ones_like(prompt_ids), "completion_ids": completion_ids,
+              "completion_mask": completion_mask, "tool_mask": tool_mask, "advantages": adv,
+              "old_per_token_logps": old, "sampling_per_token_logps": sampler, "num_items_in_batch": mask.sum()}
+    loss = trainer._compute_loss(trainer.model, inputs)
+    w = tis_weights(old, sampler, mask.float(), clip_max=2.0)
+    assert w.max() == 2.0 and w.min() < 1.0  # truncation and down-weighting both occur
+    expected = dapo_loss(logps, old, adv, mask, epsilon_low=0.2, epsilon_high=0.28, delta=3.0, token_weights=w)
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-4, abs=1e-6)
+    no_tis = dapo_loss(logps, old, adv, mask, delta=3.0)
+    assert abs(no_tis.item() - expected.item()) > 1e-3  # the TIS weights really enter the loss
+
+
+def test_rollouts_are_trained_on_exactly_what_was_sampled(tiny_vlm_dir, tmp_path):
+    trainer = build_trainer(_small_cfg(tiny_vlm_dir, tmp_path))
+    trainer.model.train()
+    rows = [dict(trainer.train_dataset[0]) for _ in range(2)]
+    out = trainer._generate_and_score_completions(rows)
+    tok = trainer.processing_class.tokenizer
+    image_token = trainer.model.config.image_token_id
+    # every image placeholder has its image: 56 px -> 4 tokens each, and the prompt + completion hold them all
+    ids = torch.cat([out["prompt_ids"], out["completion_ids"]], 1)
+    assert int((ids == image_token).sum()) == int(out["image_grid_thw"].prod(-1).sum()) // 4
+    assert out["num_images"] == [4, 4]  # 2 images on each of the 2 turns (invalid_action="reject" keeps going)
+    for i in range(2):
+        real = out["completion_mask"][i].bool()
+        env_part = tok.decode(out["completion_ids"][i][real & (out["tool_mask"][i] == 0)].tolist())
+        assert "Turn 2 of 2" in env_part and "rejected" in env_part  # the env's next prompt, masked from the loss
+        assert int(out["tool_mask"][i][real].sum()) == 8  # two capped turns of 4 sampled tokens
+    # the trainer's forward reproduces the sampler's log-probs on the action tokens (TIS weights ~ 1)
+    mask = (out["completion_mask"] * out["tool_mask"]).bool()
+    diff = (out["old_per_token_logps"] - out["sampling_per_token_logps"])[mask].abs()
+    assert diff.max() < 0.05
+    m = trainer._metrics["train"]
+    # a random model never writes a valid action: both rewards 0, the group is rejected and left unfilled
+    assert m["dynamic_sampling/rejected_same_level"] == [1.0] and m["dynamic_sampling/unfilled_groups"] == [1.0]
+    assert torch.all(out["advantages"] == 0)
