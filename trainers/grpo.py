@@ -67,6 +67,9 @@ class EnvSettings:
     """YAML of a ``TaskGenConfig`` for generated tasks (``None``: the env's default)."""
     tasks: str | None = None
     """A directory of task files instead of generated tasks."""
+    system_prompt: str | None = None
+    """System prompt of the rollout conversations (``None``: ``gizmo_gym.conversation.SYSTEM_PROMPT``; the
+    tiny CPU demo uses a one-line prompt to keep its context short). Must match the SFT data's."""
 
     def make(self):
         """A fresh env with these settings."""
@@ -242,6 +245,8 @@ def _trainer_class():
             self._fresh_seed = 0
             self._tis_local = run.tis and not self.use_vllm
             self.iteration_log: list[dict] = []
+            prompt = run.env.system_prompt
+            self._conversation_kwargs = {} if prompt is None else {"system_prompt": prompt}
 
         # ----------------------------------------------------------------- rollouts
         def _envs(self, n: int) -> list:
@@ -296,7 +301,7 @@ def _trainer_class():
                     task = env.unwrapped.task
                 else:  # ... and are shared by its K rollouts (no regeneration)
                     obs, _ = env.reset(seed=int(seeds[i // K]), options={"task": task})
-                conv = build_conversation([obs], [])
+                conv = build_conversation([obs], [], **self._conversation_kwargs)
                 text = proc.apply_chat_template(conv["messages"], tokenize=False, add_generation_prompt=True)
                 ids = encode_text(proc, text, conv["images"])
                 rollouts.append(_Rollout(env=env, ids=list(ids), prompt_len=len(ids), images=list(conv["images"])))

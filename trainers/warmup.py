@@ -39,6 +39,8 @@ class ScriptedWarmup:
     """Orthographic views (off keeps the tiny demo's context short)."""
     seed: int = 0
     """Seed of tasks and edits."""
+    system_prompt: str | None = None
+    """Conversation system prompt (``None``: the env's ``SYSTEM_PROMPT``); must match the GRPO config's."""
 
 
 def _random_edit(rng: random.Random, cfg: ScriptedWarmup) -> str:
@@ -77,7 +79,8 @@ def scripted_warmup_dataset(cfg: ScriptedWarmup):
                 actions = actions[: t + 1]
                 break
             observations.append(obs)
-        conv = build_conversation(observations, actions)
+        kwargs = {} if cfg.system_prompt is None else {"system_prompt": cfg.system_prompt}
+        conv = build_conversation(observations, actions, **kwargs)
         rows.append({**conv, "final_reward": float(reward), "n_edits": len(actions) - 1})
     env.close()
     return Dataset.from_list(rows)

@@ -13,6 +13,7 @@ env:
   image_size: 112
   invalid_action: terminate
   exclude_symmetric: true
+  system_prompt: "Align the asset. Reply with one action tag: update_pose, switch_obs, permute_axis or stop."
 iterations: 4
 prompts_per_iteration: 2
 num_generations: 8

@@ -5,17 +5,18 @@ model: tiny:runs/tiny_vlm
 dataset: runs/warmup_easy
 output_dir: runs/sft_tiny_warmup
 scripted_warmup:
-  episodes: 96
+  episodes: 64
   max_edits: 2
   task_config: configs/grpo/tasks_easy.yaml
   initializer: sam3d
   image_size: 112
   ortho: false
   seed: 0
+  system_prompt: "Align the asset. Reply with one action tag: update_pose, switch_obs, permute_axis or stop."
 learning_rate: 1.0e-3
 lr_scheduler_type: cosine
 warmup_steps: 10
-max_steps: 100
+max_steps: 60
 per_device_train_batch_size: 8
 logging_steps: 10
 save_steps: 1000
