@@ -25,7 +25,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -122,9 +122,7 @@ def _task_for(env, cfg: DataConfig, i: int):
 
         x0 = T.make_initial_pose(init, task.target, rng, observed_points=_observed_target_points(task))
         return task.with_initial(x0, init)
-    gen = env._gen_config
-    gen = gen.replace(initializer=init) if hasattr(gen, "replace") else gen
-    return T.generate_task(gen, seed)
+    return T.generate_task(dataclasses.replace(env._gen_config, initializer=init), seed)
 
 
 def rollout_conversation(env, cfg: DataConfig, i: int, timings: dict | None = None) -> list[dict]:
@@ -247,6 +245,9 @@ def _work_shard(args) -> tuple[int, int, dict]:
     cfg, shard, out = args
     global _WORKER_ENV
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    import datasets as D
+
+    D.disable_progress_bars()
     if _WORKER_ENV is None:
         _WORKER_ENV = _make_env(cfg)
     timings: dict = {}

@@ -6,6 +6,7 @@ Imports the pose math, the grammar, the metrics, the reward, the renderer and th
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import string
 from dataclasses import dataclass
@@ -126,7 +127,7 @@ class GizmoPlacementEnv(gym.Env):
             elif isinstance(cfg, (str, os.PathLike)):
                 cfg = T.TaskGenConfig.from_yaml(cfg)
             if initializer is not None:
-                cfg = cfg.replace(initializer=initializer) if hasattr(cfg, "replace") else cfg
+                cfg = dataclasses.replace(cfg, initializer=initializer)
             self._gen_config = cfg
         elif isinstance(tasks, T.Task):
             self._task_list = [tasks]
