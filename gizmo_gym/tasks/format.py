@@ -262,7 +262,8 @@ def save_task(task: Task, path: str | os.PathLike, *, compress: bool = True) -> 
     """Write ``task`` to ``path`` (one ``.npz`` file), validating it first.
 
     The write goes to a temporary file renamed into place, so an interrupted run never leaves a
-    half-written task behind (the CLI's resume relies on this).
+    half-written task behind (the CLI's resume relies on this). Member timestamps are fixed, so equal
+    tasks give byte-identical files.
 
     Args:
         task: the task to write.
@@ -278,12 +279,17 @@ def save_task(task: Task, path: str | os.PathLike, *, compress: bool = True) -> 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     mode = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    def member(name: str) -> zipfile.ZipInfo:
+        info = zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0))  # fixed: identical tasks, identical files
+        info.compress_type = mode
+        return info
+
     with zipfile.ZipFile(tmp, "w", compression=mode, compresslevel=1 if compress else None) as zf:
-        zf.writestr("meta.json", _to_json(meta))
+        zf.writestr(member("meta.json"), _to_json(meta))
         for key, arr in arrays.items():
             buf = io.BytesIO()
             np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
-            zf.writestr(key + ".npy", buf.getvalue())
+            zf.writestr(member(key + ".npy"), buf.getvalue())
     os.replace(tmp, path)
     return path
 

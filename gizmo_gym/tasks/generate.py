@@ -381,3 +381,27 @@ def generate_task(config: TaskGenConfig, seed: int) -> Task:
             "scene_objects": [o.name for o in scene.layout.objects],
         },
     )
+
+
+def _worker_init() -> None:
+    """Worker setup of the CLI's process pool (importable, so that ``spawn`` can pickle it)."""
+    import os
+
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def generate_block(job: tuple[dict, str, list[int]]) -> list[tuple[int, float]]:
+    """Generate and save the tasks of ``job = (config dict, out dir, seeds)``; returns (seed, seconds) pairs."""
+    import time
+
+    from gizmo_gym.tasks.format import save_task, task_path
+
+    cfg_dict, out, seeds = job
+    cfg = TaskGenConfig.from_dict(cfg_dict)
+    done = []
+    for s in seeds:
+        t0 = time.perf_counter()
+        task = generate_task(cfg, s)
+        save_task(task, task_path(out, task.task_id))
+        done.append((s, time.perf_counter() - t0))
+    return done
