@@ -2,14 +2,14 @@
 
 ``CaptureError`` is a ``TaskError``: a capture is the raw material of a task, so code that already
 catches ``TaskError`` keeps working. ``SceneGraphError`` covers a corrupt or inconsistent scene graph
-file. Imports only ``gizmo_gym.errors``.
+file. ``RunConfigError`` is a driver config (YAML) with an unknown key or a bad value. Imports only ``gizmo_gym.errors``.
 """
 
 from __future__ import annotations
 
 from gizmo_gym.errors import TaskError
 
-__all__ = ["CaptureError", "SceneGraphError"]
+__all__ = ["CaptureError", "SceneGraphError", "RunConfigError"]
 
 
 class CaptureError(TaskError):
@@ -18,3 +18,7 @@ class CaptureError(TaskError):
 
 class SceneGraphError(TaskError):
     """A scene graph, evidence bundle or scene file that is missing, corrupt or inconsistent."""
+
+
+class RunConfigError(TaskError):
+    """A driver configuration (``upstream.config``) with an unknown key, a wrong type or an out-of-range value."""

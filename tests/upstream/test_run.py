@@ -1,0 +1,221 @@
+"""The bridge (EvidenceBundle -> Task), the typed driver config, the synthetic capture source and the driver."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gizmo_gym.metrics import box_iou_3d, rotation_error_deg
+from gizmo_gym.pose import AXIS_PERMUTATIONS, PoseState, box_corners, euler_zxy_matrix, permutation_matrix
+from gizmo_gym.tasks.format import validate_task
+from upstream.bridge import BRIDGE_INITIALIZER, bundle_to_task, capture_rgb, equivalent_box_nearest
+from upstream.compose import read_gltf_graph
+from upstream.config import RunConfig, config_from_dict, load_run_config
+from upstream.errors import CaptureError, RunConfigError
+from upstream.generate import PointCompletionGenerator
+from upstream.parse import GroundTruthObject, OracleDetector, ParseConfig, parse_capture
+from upstream.run import (NOOP_ACTION, SceneInput, build_tasks, load_scenes, main, make_detector, real_up, run_episode,
+                          run_scene)
+from upstream.synthetic import SyntheticCaptureConfig, speed_profile_times
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIGS = sorted((ROOT / "configs" / "upstream").glob("*.yaml"))
+TINY = ROOT / "configs" / "upstream" / "tiny.yaml"
+
+
+def _same_box(a: PoseState, b: PoseState) -> bool:
+    ca, cb = box_corners(a), box_corners(b)
+    d = np.linalg.norm(ca[:, None] - cb[None], axis=2)
+    return bool(d.min(axis=1).max() < 1e-9 and d.min(axis=0).max() < 1e-9)
+
+
+# ------------------------------------------------------------------ bridge
+
+
+def test_equivalent_box_is_the_same_box_with_the_nearest_axes():
+    r = euler_zxy_matrix(30.0, 10.0, -5.0)
+    box = PoseState(center=[0.1, 0.2, 0.3], rotation=r, size=[0.1, 0.2, 0.4])
+    for x, z in AXIS_PERMUTATIONS:
+        m = permutation_matrix(x, z)
+        near = box.rotation @ m @ euler_zxy_matrix(12.0, 0.0, 0.0)  # a guess 12 degrees off a relabelling
+        eq = equivalent_box_nearest(box, near)
+        assert _same_box(eq, box)
+        assert np.allclose(eq.rotation, box.rotation @ m)  # the relabelling nearest the guess
+        assert rotation_error_deg(eq.rotation, near) == pytest.approx(12.0, abs=1e-6)
+
+
+def test_bundle_to_task_frames_poses_and_validity(world):
+    cap, gt, ids = world
+    graph = parse_capture(cap, OracleDetector([GroundTruthObject(c, b, k) for c, b, k in gt], ids, seed=0),
+                          ParseConfig(), keyframes=[0, 3, 6, 9])
+    node = max(graph.nodes, key=lambda n: box_iou_3d(n.box, gt[0][1]))
+    asset = PointCompletionGenerator().generate(node)
+    pts = np.zeros((10, 3), np.float32)
+    task = bundle_to_task(node, cap, asset, scene_points=pts, scene_colors=np.zeros((10, 3), np.uint8), task_id="t0",
+                          target=gt[0][1], max_frames=3)
+    validate_task(task)
+    assert task.initializer == BRIDGE_INITIALIZER and task.initial.allclose(node.box)
+    assert _same_box(task.target, gt[0][1])  # the true box, possibly with relabelled axes
+    assert rotation_error_deg(task.target.rotation, node.box.rotation) <= 45.0 + 1e-6
+    assert len(task.frames) == 3
+    areas = [int(f.mask.sum()) for f in task.frames]
+    assert areas == sorted(areas, reverse=True)  # the best-seen view is the main view
+    best = int(np.argmax([m.sum() for m in node.masks]))
+    np.testing.assert_array_equal(task.frames[0].depth, cap.depths[node.views[best]])
+    np.testing.assert_array_equal(task.frames[0].box2d, node.boxes2d[best])
+    assert task.frames[0].rgb.shape == cap.depths.shape[1:] + (3,)  # no colour: a depth shading
+    # without ground truth the task is unscored and its target is x0
+    free = bundle_to_task(node, cap, asset, scene_points=pts, scene_colors=np.zeros((10, 3), np.uint8), task_id="t1")
+    assert free.target.allclose(free.initial) and free.provenance["scored"] is False
+    assert len(free.object_points) == len(node.points)
+
+
+def test_bundle_to_task_rejects_bad_input(world):
+    cap, gt, ids = world
+    graph = parse_capture(cap, OracleDetector([GroundTruthObject(c, b, k) for c, b, k in gt], ids, seed=0),
+                          ParseConfig(), keyframes=[0, 6])
+    node = graph.nodes[0]
+    import trimesh
+
+    with pytest.raises(CaptureError, match="not canonical"):
+        bundle_to_task(node, cap, trimesh.creation.box(extents=(2, 1, 1)), scene_points=np.zeros((1, 3)),
+                       scene_colors=np.zeros((1, 3), np.uint8), task_id="bad")
+    with pytest.raises(CaptureError, match="max_frames"):
+        bundle_to_task(node, cap, trimesh.creation.box(), scene_points=np.zeros((1, 3)),
+                       scene_colors=np.zeros((1, 3), np.uint8), task_id="bad", max_frames=0)
+
+
+def test_capture_rgb_uses_colour_and_checks_its_size(world):
+    cap, _, _ = world
+    from dataclasses import replace
+
+    coloured = replace(cap, colors=np.full(cap.depths.shape + (3,), 7, np.uint8))
+    assert (capture_rgb(coloured, 0) == 7).all()
+    wrong = replace(cap, colors=np.zeros((len(cap), 4, 4, 3), np.uint8))
+    with pytest.raises(CaptureError, match="does not match depth"):
+        capture_rgb(wrong, 0)
+
+
+# ------------------------------------------------------------------ config
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.name for p in CONFIGS])
+def test_every_shipped_config_loads(path):
+    cfg = load_run_config(path)
+    assert isinstance(cfg, RunConfig) and cfg.name == path.stem
+
+
+def test_config_rejects_unknown_keys_and_bad_values():
+    with pytest.raises(RunConfigError, match=r"config.parse: unknown keys \['treshold'\]"):
+        config_from_dict(RunConfig, {"parse": {"treshold": 0.4}})
+    with pytest.raises(RunConfigError, match="detector.kind"):
+        config_from_dict(RunConfig, {"detector": {"kind": "yolo"}})
+    with pytest.raises(RunConfigError, match="detector.oracle: unknown keys"):
+        config_from_dict(RunConfig, {"detector": {"oracle": {"objects": []}}})
+    with pytest.raises(RunConfigError, match="speed_variation"):
+        config_from_dict(RunConfig, {"synthetic": {"speed_variation": 1.0}})
+    cfg = config_from_dict(RunConfig, {"parse": {"relations": {"merge_iou": 0.5}}, "synthetic": {"families": ["room"]}})
+    assert cfg.parse.relations.merge_iou == 0.5 and cfg.synthetic.families == ("room",)
+
+
+def test_speed_profile_is_monotone_with_varying_speed():
+    t = speed_profile_times(41, 0.8, 2)
+    assert t[0] == 0.0 and t[-1] == pytest.approx(1.0) and (np.diff(t) > 0).all()
+    steps = np.diff(t)
+    assert steps.max() / steps.min() > 5  # lingering and sweeping phases
+    assert np.allclose(speed_profile_times(5, 0.0, 3), np.linspace(0, 1, 5))
+
+
+def test_real_up_reads_gravity(tmp_path):
+    assert real_up(tmp_path) == (0.0, 0.0, 1.0)
+    (tmp_path / "gravity-direction.txt").write_text("0\n0\n-2\n")
+    assert real_up(tmp_path) == pytest.approx((0.0, 0.0, 1.0))
+    assert real_up(tmp_path, (0, 1, 0)) == (0.0, 1.0, 0.0)
+    (tmp_path / "gravity-direction.txt").write_text("0 0\n")
+    with pytest.raises(CaptureError, match="3-vector"):
+        real_up(tmp_path)
+
+
+# ------------------------------------------------------------------ driver on a tiny synthetic capture
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = load_run_config(TINY)
+    scene = load_scenes("synthetic:0", cfg)[0]
+    graph = parse_capture(scene.capture, make_detector(scene, cfg), cfg.parse)
+    return cfg, scene, graph
+
+
+def test_synthetic_capture_has_consistent_ground_truth(tiny):
+    cfg, scene, _ = tiny
+    t = scene.truth
+    assert len(scene.capture) == cfg.synthetic.num_frames and scene.capture.colors is not None
+    assert t.instance_ids.shape == scene.capture.depths.shape
+    for k, obj in enumerate(t.objects):
+        v, _ = t.object_meshes[k]
+        local = (v - obj.box.center) @ obj.box.rotation
+        assert np.allclose(np.abs(local).max(0), obj.box.size / 2, atol=1e-6)  # the box is the mesh's box
+    # every frame shows some object (layouts whose orbit passes behind a wall are redrawn)
+    counts = [(t.instance_ids[f] >= 0).sum() for f in range(len(scene.capture))]
+    assert min(counts) >= cfg.synthetic.min_visible_px
+    again = load_scenes("synthetic:0", cfg)[0]
+    np.testing.assert_array_equal(again.capture.depths, scene.capture.depths)
+
+
+def test_expert_places_assets_better_than_noop_on_the_same_parse(tiny):
+    cfg, scene, graph = tiny
+    expert = run_scene(scene, "expert", cfg, graph=graph)
+    noop = run_scene(scene, "noop", cfg, graph=graph)
+    e, n = expert["metrics"], noop["metrics"]
+    for k in ("map", "ap25", "ap50"):
+        assert e[k] == n[k]  # detection scores the parse, not the placement
+    assert e["map"] > 0.5 and expert["n_objects"] >= 2
+    assert e["bbox_iou"] > n["bbox_iou"] + 0.05
+    matched = [o for o in expert["objects"] if o["true_object"] is not None]
+    assert matched and all(o["iou_final"] > 0.9 and o["iou_final"] > o["iou_initial"] for o in matched)
+    assert all(o["turns"] == 1 and o["iou_final"] == o["iou_initial"] for o in noop["objects"] if o["true_object"])
+    assert all(o["valid"] for o in expert["objects"])
+
+
+def test_noop_episode_is_one_stop_and_keeps_the_representative_box(tiny):
+    cfg, scene, graph = tiny
+    node, asset, task, j = build_tasks(scene, graph, cfg)[0]
+    res = run_episode(task, "noop", cfg)
+    assert res.actions == [NOOP_ACTION] and res.turns == 1 and res.final.allclose(node.box)
+    with pytest.raises(CaptureError, match="--policy"):
+        run_episode(task, "random", cfg)
+
+
+def test_expert_needs_ground_truth(tiny):
+    cfg, scene, graph = tiny
+    blind = SceneInput(scene.capture, scene.scene_points, scene.scene_colors, None, "bop:upstream-test")
+    with pytest.raises(CaptureError, match="needs ground truth"):
+        run_scene(blind, "expert", cfg, graph=graph)
+    rec = run_scene(blind, "noop", cfg, graph=graph)
+    assert "metrics" not in rec and rec["n_objects"] == len(rec["objects"])
+
+
+def test_cli_writes_graph_scene_and_results(tmp_path, capsys):
+    assert main(["--capture", "synthetic:0", "--policy", "expert", "--config", str(TINY), "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    rec = res["scenes"][0]
+    assert res["policy"] == "expert" and res["summary"]["scenes"] == 1
+    assert set(rec["metrics"]) >= {"map", "ap25", "ap50", "cd_m2", "fscore", "bbox_iou", "object_cd", "object_fscore"}
+    scene_dir = tmp_path / rec["capture"]
+    assert (scene_dir / "scene_graph.json").is_file() and (scene_dir / "scene_graph.npz").is_file()
+    composed, meta = read_gltf_graph(scene_dir / "scene_expert.glb")
+    assert len(meta["objects"]) == rec["n_objects"] + rec["n_supports"]
+    assert {o["node"] for o in meta["objects"]} <= set(composed.geometry)
+    assert "mean over scenes" in capsys.readouterr().out
+
+
+def test_bad_capture_specs():
+    cfg = RunConfig()
+    with pytest.raises(CaptureError, match="synthetic:"):
+        load_scenes("synthetic:x", cfg)
+    with pytest.raises(CaptureError, match="neither"):
+        load_scenes("/no/such/folder", cfg)
