@@ -12,8 +12,9 @@ Timed, interleaved call by call (the machine is noisy, so only medians of interl
       call (re-upload of the cloud and the asset), unsorted GL_POINTS, no cached layers, no culling.
 
 Observations: "default" = 1 main pair + orthographic x, y, z at 448 px; "4-view" = 4 main pairs +
-orthographic x, y, z; "permute_axis" (fast only) = 1 main pair + six asset-only views. The asset pose
-changes every call (rotation, translation and size), so no per-state cache helps.
+orthographic x, y, z; "permute_axis" (fast only) = 1 main pair + six asset-only views. Every call gets
+a new asset pose (rotation, translation and size all change), so neither the per-state tile cache nor
+anything keyed on the size helps: these are worst-case step costs.
 
 Run: ``python benchmarks/render.py [--repeats 15] [--json out.json]``.
 """
@@ -120,8 +121,8 @@ def main(argv=None) -> dict:
     times: dict[str, list[float]] = {f"{k} {w}": [] for k in configs for w in ("fast", "baseline")}
     times["permute_axis fast"] = []
     for it in range(args.repeats + 2):
-        state = perturbed(target, rng)
         for name, (main, mode) in configs.items():
+            state = perturbed(target, rng)  # a new state per call: no tile of an earlier call can be reused
             t0 = time.perf_counter()
             fast.render_views(state, mode=mode, main_frames=main)
             t1 = time.perf_counter()
@@ -130,6 +131,7 @@ def main(argv=None) -> dict:
             if it >= 2:
                 times[f"{name} fast"].append(t1 - t0)
                 times[f"{name} baseline"].append(t2 - t1)
+        state = perturbed(target, rng)
         t0 = time.perf_counter()
         fast.render_views(state, mode="permute_axis", main_frames=[0])
         if it >= 2:

@@ -27,6 +27,15 @@ Cloud splatting: ``cloud_splat="cpu"`` splats with compiled numba code (fastest 
 points cost per-point setup), ``"gl"`` draws GL_POINTS (fastest on a GPU); ``"auto"`` picks by the
 GL renderer string. The point-cloud layers of the capture cameras never change during a task, so they
 are rendered once and cached on the GPU.
+
+Orthographic views on the CPU path: they look along the box's own axes, so the asset in them is the
+canonical asset under an axis-aligned scaling. Its colour / normal / height G-buffer is rendered once per
+task and axis and resampled each step (:mod:`~gizmo_gym.render.canonical`), composited with the CPU
+splat of the cropped cloud, the occlusion cue and the GL-drawn box and gizmo; GL rasterises the asset
+only in the perspective views. On the ``"gl"`` path every view is drawn by GL.
+
+The finished images of the last rendered state are kept by caption: rendering the same state again
+(``switch_obs`` leaves it unchanged, so the main pair repeats) reuses them.
 """
 
 from __future__ import annotations
@@ -36,8 +45,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from gizmo_gym.errors import RenderError
-from gizmo_gym.pose import AXIS_VECTORS, PoseState, as_pose
+from gizmo_gym.pose import PoseState, as_pose
 from gizmo_gym.render.camera import Camera, OrthoCamera
+from gizmo_gym.render.canonical import ORTHO_UP, CanonicalView, canonical_resolution, composite_view, ortho_frame, signed_axis
 from gizmo_gym.render.context import context_generation, get_context
 from gizmo_gym.render.overlay import box_overlay, draw_caption, draw_labels, gizmo_overlay
 from gizmo_gym.render.rgbd import DEFAULT_LIGHT_CAM
@@ -47,10 +57,9 @@ from gizmo_gym.render.splat import crop_indices, estimate_point_spacing, morton_
 __all__ = ["ObservationRenderer", "ORTHO_UP", "PERMUTE_AXIS_VIEWS", "RENDER_MODES"]
 
 RENDER_MODES = ("default", "permute_axis")
-#: Signed view axis -> the local axis shown as image "up" in that orthographic view.
-ORTHO_UP = {"+x": "z", "-x": "z", "+y": "z", "-y": "z", "+z": "y", "-z": "y"}
 #: The six asset-only views of ``permute_axis`` mode, in order.
 PERMUTE_AXIS_VIEWS = ("+x", "-x", "+y", "-y", "+z", "-z")
+_AMBIENT = 0.35  #: ambient term of the asset shading (the rest is Lambert from the headlight)
 _QUAD = np.array([[-1, -1], [1, -1], [-1, 1], [-1, 1], [1, -1], [1, 1]], dtype=np.float32)
 
 
@@ -58,8 +67,10 @@ _QUAD = np.array([[-1, -1], [1, -1], [-1, 1], [-1, 1], [1, -1], [1, 1]], dtype=n
 class _Tile:
     caption: str
     camera: object
-    layer: tuple | None  # (color texture, depth texture) of the point-cloud layer, or None
+    layer: tuple | None  # ("frame", k) / ("ortho", axis): which point-cloud layer, or None (asset alone)
     gizmo_len: float
+    axis: str | None = None  # signed axis of an orthographic view
+    composite: bool = False  # GL draws only the overlay; the CPU composites asset + cloud (canonical.py)
 
 
 def _is_closed_outward(vertices: np.ndarray, faces: np.ndarray) -> bool:
@@ -73,12 +84,9 @@ def _is_closed_outward(vertices: np.ndarray, faces: np.ndarray) -> bool:
         return False
 
 
-def _signed(axis: str) -> str:
-    a = str(axis).strip().lower()
-    a = a if a[:1] in "+-" else "+" + a
-    if a not in ORTHO_UP:
-        raise RenderError(f"orthographic axis must be one of x, y, z, +x, -x, +y, -y, +z, -z; got {axis!r}")
-    return a
+_signed = signed_axis
+#: Half side (canonical units) of the square a canonical G-buffer covers: the unit box plus 1 % per side.
+_CANON_HALF = 0.51
 
 
 class ObservationRenderer:
@@ -200,7 +208,11 @@ class ObservationRenderer:
         self._bg_rgba = np.array(list(np.asarray(background, dtype=np.uint8)) + [255], dtype=np.uint8)
         self._gpu: dict | None = None
         self._gen = -1
-        self._asset_view_cache: tuple[bytes, list] | None = None
+        # canonical G-buffers of the orthographic views (CPU arrays: they survive a context release)
+        self._canonical: dict[str, CanonicalView] = {}
+        self._canon_res = min(4096, canonical_resolution(S, self.ortho_margin, _CANON_HALF))
+        # the finished tiles of the last rendered state, by caption (the env may render a state twice)
+        self._tile_cache: tuple[bytes, dict[str, np.ndarray]] = (b"", {})
 
     # ------------------------------------------------------------------ GPU resources
     def _ensure_gpu(self) -> dict:
@@ -231,7 +243,6 @@ class ObservationRenderer:
         gpu["scratch_layers"] = []
         gpu["fbos"] = {}
         self._gpu, self._gen = gpu, context_generation()
-        self._asset_view_cache = None
         return gpu
 
     def _new_layer(self, gpu):
@@ -305,11 +316,9 @@ class ObservationRenderer:
     # ------------------------------------------------------------------ cameras
     def ortho_camera(self, state: PoseState, axis: str) -> OrthoCamera:
         """The orthographic camera of view ``axis`` ("+x", "-y", …) for ``state`` (see the module docs)."""
-        a = _signed(axis)
-        e, up = AXIS_VECTORS[a.lstrip("+")], AXIS_VECTORS[ORTHO_UP[a]]
+        e, up, right_local = ortho_frame(axis)
         r = state.rotation
-        fwd, down = -(r @ e), -(r @ up)
-        right = np.cross(down, fwd)
+        fwd, down, right = -(r @ e), -(r @ up), r @ right_local
         size = state.size
         visible = [size[i] for i in range(3) if e[i] == 0]
         half = 0.5 * max(visible) * (1.0 + 2.0 * self.ortho_margin)
@@ -319,6 +328,51 @@ class ObservationRenderer:
         pose[:3, 0], pose[:3, 1], pose[:3, 2] = right, down, fwd
         pose[:3, 3] = state.center + (r @ e) * dist
         return OrthoCamera(pose, half, self.image_size, self.image_size, near=0.01, far=2.0 * dist + 1.0)
+
+    def _canonical_view(self, gpu, axis: str) -> CanonicalView:
+        """The G-buffer of view ``axis`` at unit size (rendered on first use, then kept for the task)."""
+        view = self._canonical.get(axis)
+        if view is not None:
+            return view
+        import moderngl
+
+        ctx, R = gpu["ctx"], self._canon_res
+        if "canon_fbo" not in gpu:
+            color = ctx.texture((R, R), 4)
+            geom = ctx.texture((R, R), 4, dtype="f4")
+            gpu["canon_fbo"] = ctx.framebuffer(color_attachments=[color, geom], depth_attachment=ctx.depth_renderbuffer((R, R)))
+            name = "gbuf_vc" if self._mesh_program == "mesh_obs_vc" else "gbuf_uc"
+            layout = [(gpu["asset_vbo"], "3f 3f 4x", "in_pos", "in_color")] if name == "gbuf_vc" else [(gpu["asset_vbo"], "3f 16x", "in_pos")]
+            gpu["canon_vao"] = ctx.vertex_array(program(name), layout, index_buffer=gpu["asset_ibo"], index_element_size=4)
+            if name == "gbuf_uc":
+                program(name)["u_color"].value = self._asset_color
+        e, up, right = ortho_frame(axis)
+        dist = 0.5 * np.sqrt(3.0) + 0.1
+        pose = np.eye(4)
+        pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, -up, -e, e * dist
+        cam = OrthoCamera(pose, _CANON_HALF, R, R, near=0.01, far=2.0 * dist + 1.0)
+        fbo = gpu["canon_fbo"]
+        fbo.use()
+        fbo.viewport = (0, 0, R, R)
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        prog = gpu["canon_vao"].program
+        prog["u_mvp"].write(cam.gl_view_projection().T.astype("f4").tobytes())
+        prog["u_mv"].write(cam.world_to_cam.T.astype("f4").tobytes())
+        ctx.disable(moderngl.BLEND)
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.depth_func = "<"
+        if self.cull_back_faces:
+            ctx.enable(moderngl.CULL_FACE)
+            ctx.cull_face = "back"
+        gpu["canon_vao"].render(moderngl.TRIANGLES)
+        ctx.disable(moderngl.CULL_FACE | moderngl.DEPTH_TEST)
+        color = np.frombuffer(fbo.read(attachment=0, components=4), np.uint8).reshape(R, R, 4)[::-1]
+        geom = np.frombuffer(fbo.read(attachment=1, components=4, dtype="f4"), np.float32).reshape(R, R, 4)[::-1]
+        # normals as int16 (the composite renormalises, so the scale drops out), height towards the camera
+        normal = np.rint(np.clip(geom[..., :3], -1.0, 1.0) * 32767.0).astype(np.int16)
+        height = np.where(color[..., 3] > 0, dist - geom[..., 3], 0.0).astype(np.float32)
+        view = self._canonical[axis] = CanonicalView(axis, np.ascontiguousarray(color), normal, height, _CANON_HALF)
+        return view
 
     def main_camera(self, k: int) -> Camera:
         """Capture camera ``k`` rescaled and letterboxed to ``image_size`` (the render's camera)."""
@@ -354,7 +408,7 @@ class ObservationRenderer:
 
         Returns:
             list of ``(caption, image uint8 (S, S, 3))``, in the order: for each main frame its input
-            then its render, then aux renders, then orthographic views.
+            then its render, then aux renders, then orthographic views. The images are the caller's.
 
         Raises:
             RenderError: unknown mode or axis, a frame index out of range, no EGL.
@@ -370,70 +424,75 @@ class ObservationRenderer:
         gpu = self._ensure_gpu()
         S = self.image_size
         glen = 0.75 * float(st.size.max())
+        composite = gpu["splat"] == "cpu"  # orthographic views from the canonical G-buffers
+
+        # tiles already rendered for exactly this state (same pose bytes) are reused as they are
+        key = st.center.tobytes() + st.rotation.tobytes() + st.size.tobytes()
+        if self._tile_cache[0] != key:
+            self._tile_cache = (key, {})
+        done = self._tile_cache[1]
 
         tiles: list[_Tile] = []
         for k in main:
             tiles.append(_Tile(f"main {k}: render", self.frames[k][0], ("frame", k), glen))
         for k in aux:
             tiles.append(_Tile(f"aux {k}: render", self.frames[k][0], ("frame", k), glen))
-        ortho_tiles = []
+        ortho_captions = []
         for a in axes:
             cam = self.ortho_camera(st, a)
-            up = ORTHO_UP[a]
-            right_vec = st.rotation.T @ cam.cam_to_world[:3, 0]
+            right_vec = ortho_frame(a)[2]
             ri = int(np.argmax(np.abs(right_vec)))
             right = ("+" if right_vec[ri] > 0 else "-") + "xyz"[ri]
             prefix = "ortho" if mode == "default" else "asset"
-            cap = f"{prefix} {a} | right {right}, up +{up}"
-            ortho_tiles.append(_Tile(cap, cam, ("ortho", a) if mode == "default" else None, min(glen, 0.85 * cam.half_width)))
+            cap = f"{prefix} {a} | right {right}, up +{ORTHO_UP[a]}"
+            ortho_captions.append(cap)
+            layer = ("ortho", a) if mode == "default" else None
+            tiles.append(_Tile(cap, cam, layer, min(glen, 0.85 * cam.half_width), axis=a, composite=composite))
+        seen = set()
+        todo = []
+        for t in tiles:  # each distinct image once, and only if not cached for this state
+            if t.caption not in done and t.caption not in seen:
+                seen.add(t.caption)
+                todo.append(t)
 
-        cached_asset_views = None
-        if mode == "permute_axis":
-            key = st.size.tobytes() + bytes([S % 256])
-            if self._asset_view_cache is not None and self._asset_view_cache[0] == key:
-                cached_asset_views = self._asset_view_cache[1]
-            else:
-                tiles.extend(ortho_tiles)
-        else:
-            tiles.extend(ortho_tiles)
-
-        # point-cloud layers: static ones cached, orthographic ones re-splatted from one crop
-        layers = []
+        # point-cloud layers: the capture cameras' are cached; orthographic ones are splatted from one crop
         crop = None
+        if any(t.layer is not None and t.layer[0] == "ortho" for t in todo) and len(self._points):
+            pad = self.crop_margin * float(st.size.max())
+            w2l = np.hstack([st.rotation.T, (-st.rotation.T @ st.center)[:, None]])
+            crop = crop_indices(self._points, w2l, 0.5 * st.size + pad)
+        layers, clouds = [], []
         scratch_i = 0
-        for t in tiles:
-            if t.layer is None:
-                layers.append(None)
-            elif t.layer[0] == "frame":
-                layers.append(self._frame_layer(gpu, t.layer[1]))
-            else:
-                if crop is None and len(self._points):
-                    pad = self.crop_margin * float(st.size.max())
-                    w2l = np.hstack([st.rotation.T, (-st.rotation.T @ st.center)[:, None]])
-                    crop = crop_indices(self._points, w2l, 0.5 * st.size + pad)
+        for t in todo:
+            layer = cloud = None
+            if t.layer is not None and t.layer[0] == "frame":
+                layer = self._frame_layer(gpu, t.layer[1])
+            elif t.layer is not None and t.composite:
+                if crop is not None and len(crop):
+                    cloud = splat_points(self._points, self._colors, t.camera, indices=crop, point_radius=self.point_radius)
+            elif t.layer is not None:
                 while len(gpu["scratch_layers"]) <= scratch_i:
                     gpu["scratch_layers"].append(self._new_layer(gpu))
                 layer = gpu["scratch_layers"][scratch_i]
                 scratch_i += 1
                 self._fill_layer(gpu, layer, t.camera, crop if crop is not None else np.zeros(0, np.int64))
-                layers.append(layer)
+            layers.append(layer)
+            clouds.append(cloud)
+        canon = {t.axis: self._canonical_view(gpu, t.axis) for t in todo if t.composite}
 
-        images: list[np.ndarray] = []
-        all_labels = []
-        if tiles:
+        if todo:
             ctx = gpu["ctx"]
-            fbo = self._framebuffer(gpu, len(tiles))
+            fbo = self._framebuffer(gpu, len(todo))
             fbo.use()
             bg = self._options["background"]
-            fbo.viewport = (0, 0, S * len(tiles), S)
+            fbo.viewport = (0, 0, S * len(todo), S)
             fbo.clear(float(bg[0]), float(bg[1]), float(bg[2]), 1.0, depth=1.0)
             mesh, lay, flat = program(self._mesh_program), program("layer"), program("flat2d")
             if self._mesh_program == "mesh_obs_uc":
                 mesh["u_color"].value = self._asset_color
             model = st.matrix()
-            mesh["u_ambient"].value = 0.35
+            mesh["u_ambient"].value = _AMBIENT
             mesh["u_light_cam"].value = tuple(float(x) for x in DEFAULT_LIGHT_CAM)
-            mesh["u_occ_tol"].value = self._options["occ_tol"]
             mesh["u_occ_color"].value = self._options["occ_color"]
             mesh["u_layer_color"].value = 0
             mesh["u_layer_depth"].value = 1
@@ -443,34 +502,39 @@ class ObservationRenderer:
             flat["u_size"].value = (float(S), float(S))
             ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
             ctx.cull_face = "back"
-            for i, (t, layer) in enumerate(zip(tiles, layers)):
+            labels_of = []
+            for i, (t, layer) in enumerate(zip(todo, layers)):
                 fbo.viewport = (i * S, 0, S, S)
-                if layer is not None:
-                    layer[0].use(0)
-                    layer[1].use(1)
-                    # the cloud (or background) first, without depth: the asset pass then decides per pixel
-                    if layer[3] is not None:
-                        fbo.color_attachments[0].write(layer[3], viewport=(i * S, 0, S, S))
-                    else:
-                        ctx.disable(moderngl.DEPTH_TEST)
-                        lay["u_tile_origin"].value = (i * S, 0)
-                        gpu["layer_vao"].render(moderngl.TRIANGLES)
-                ctx.enable(moderngl.DEPTH_TEST)
-                ctx.depth_func = "<"
-                mv = t.camera.world_to_cam @ model
-                mesh["u_mvp"].write((t.camera.gl_projection() @ mv).T.astype("f4").tobytes())
-                mesh["u_mv"].write(mv.T.astype("f4").tobytes())
-                mesh["u_ortho"].value = isinstance(t.camera, OrthoCamera)
-                mesh["u_use_layer"].value = layer is not None
-                mesh["u_tile_origin"].value = (i * S, 0)
-                if self.cull_back_faces:
-                    ctx.enable(moderngl.CULL_FACE)
-                gpu["asset_vao"].render(moderngl.TRIANGLES)
-                ctx.disable(moderngl.CULL_FACE)
-                ctx.disable(moderngl.DEPTH_TEST)
+                if t.composite:  # the overlay alone, on a transparent tile
+                    fbo.clear(0.0, 0.0, 0.0, 0.0, viewport=(i * S, 0, S, S))
+                else:
+                    if layer is not None:
+                        layer[0].use(0)
+                        layer[1].use(1)
+                        # the cloud (or background) first, without depth: the asset pass then decides per pixel
+                        if layer[3] is not None:
+                            fbo.color_attachments[0].write(layer[3], viewport=(i * S, 0, S, S))
+                        else:
+                            ctx.disable(moderngl.DEPTH_TEST)
+                            lay["u_tile_origin"].value = (i * S, 0)
+                            gpu["layer_vao"].render(moderngl.TRIANGLES)
+                    ctx.enable(moderngl.DEPTH_TEST)
+                    ctx.depth_func = "<"
+                    mv = t.camera.world_to_cam @ model
+                    mesh["u_mvp"].write((t.camera.gl_projection() @ mv).T.astype("f4").tobytes())
+                    mesh["u_mv"].write(mv.T.astype("f4").tobytes())
+                    mesh["u_ortho"].value = isinstance(t.camera, OrthoCamera)
+                    mesh["u_use_layer"].value = layer is not None
+                    mesh["u_tile_origin"].value = (i * S, 0)
+                    mesh["u_occ_tol"].value = self._occlusion_tolerance(st, t.camera)
+                    if self.cull_back_faces:
+                        ctx.enable(moderngl.CULL_FACE)
+                    gpu["asset_vao"].render(moderngl.TRIANGLES)
+                    ctx.disable(moderngl.CULL_FACE)
+                    ctx.disable(moderngl.DEPTH_TEST)
                 bv, bc = box_overlay(st, t.camera)
                 gv, gc, labels = gizmo_overlay(st, t.camera, t.gizmo_len)
-                all_labels.append(labels)
+                labels_of.append(labels)
                 data = np.hstack([np.vstack([bv, gv]), np.vstack([bc, gc])]).astype(np.float32)
                 if len(data):
                     raw = data.tobytes()
@@ -478,41 +542,47 @@ class ObservationRenderer:
                         gpu["flat_vbo"].orphan(len(raw))
                     gpu["flat_vbo"].write(raw)
                     gpu["flat_vao"].render(moderngl.TRIANGLES, vertices=len(data))
-            raw = np.frombuffer(fbo.read(viewport=(0, 0, S * len(tiles), S), components=3), dtype=np.uint8)
-            strip = raw.reshape(S, S * len(tiles), 3)[::-1]
-            images = [np.ascontiguousarray(strip[:, i * S : (i + 1) * S]) for i in range(len(tiles))]
+            raw = np.frombuffer(fbo.read(viewport=(0, 0, S * len(todo), S), components=4), dtype=np.uint8)
+            strip = raw.reshape(S, S * len(todo), 4)  # GL rows: bottom-up
+            for i, (t, cloud, labels) in enumerate(zip(todo, clouds, labels_of)):
+                tile = strip[:, i * S : (i + 1) * S]
+                if t.composite:
+                    img = composite_view(
+                        canon[t.axis], st, t.camera, np.ascontiguousarray(tile), cloud=cloud,
+                        light_cam=DEFAULT_LIGHT_CAM, ambient=_AMBIENT, background=self._bg_rgba[:3],
+                        occ_color=np.asarray(self._options["occ_color"][:3]) * 255.0, occ_alpha=self._options["occ_color"][3],
+                        occ_tol=self._occlusion_tolerance(st, t.camera),
+                    )
+                else:
+                    img = np.ascontiguousarray(tile[::-1, :, :3])
+                draw_labels(img, labels)
+                draw_caption(img, t.caption)
+                done[t.caption] = img
 
         out: list[tuple[str, np.ndarray]] = []
-        rendered = {}
-        for t, img, labels in zip(tiles, images, all_labels):
-            draw_labels(img, labels)
-            draw_caption(img, t.caption)
-            rendered[t.caption] = img
         for k in main:
             if k not in self._input_cache:
                 self._input_cache[k] = draw_caption(self.input_image(k), f"main {k}: input")
             out.append((f"main {k}: input", self._input_cache[k].copy()))
-            out.append((f"main {k}: render", rendered[f"main {k}: render"]))
+            out.append((f"main {k}: render", done[f"main {k}: render"].copy()))
         for k in aux:
-            out.append((f"aux {k}: render", rendered[f"aux {k}: render"]))
-        if cached_asset_views is not None:
-            out.extend((c, im.copy()) for c, im in cached_asset_views)
-        else:
-            views = [(t.caption, rendered[t.caption]) for t in ortho_tiles]
-            out.extend(views)
-            if mode == "permute_axis":
-                self._asset_view_cache = (st.size.tobytes() + bytes([S % 256]), [(c, im.copy()) for c, im in views])
+            out.append((f"aux {k}: render", done[f"aux {k}: render"].copy()))
+        out.extend((c, done[c].copy()) for c in ortho_captions)
         return out
+
+    def _occlusion_tolerance(self, state: PoseState, camera) -> float:
+        """How much nearer (m) than the asset surface the cloud must be to count as in front of it."""
+        return self._options["occ_tol"]
 
     def release(self) -> None:
         """Free this renderer's GPU objects (the shared context stays; see ``release_context``)."""
         gpu, self._gpu = self._gpu, None
         if gpu is None or self._gen != context_generation():
             return
-        objs = [gpu.get(k) for k in ("asset_vao", "asset_vbo", "asset_ibo", "layer_vao", "quad_vbo", "flat_vao", "flat_vbo", "pts_vao", "pts_vbo", "col_vbo", "layer_fbo_depth")]
+        objs = [gpu.get(k) for k in ("asset_vao", "canon_vao", "asset_vbo", "asset_ibo", "layer_vao", "quad_vbo", "flat_vao", "flat_vbo", "pts_vao", "pts_vbo", "col_vbo", "layer_fbo_depth")]
         for layer in list(gpu["frame_layers"].values()) + gpu["scratch_layers"]:
             objs.extend(layer[:3])
-        for fbo in gpu["fbos"].values():
+        for fbo in list(gpu["fbos"].values()) + ([gpu["canon_fbo"]] if "canon_fbo" in gpu else []):
             objs.extend([*fbo.color_attachments, fbo.depth_attachment, fbo])
         for o in objs:
             if o is not None:

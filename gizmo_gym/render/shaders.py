@@ -9,13 +9,15 @@
   the splatted tile into the framebuffer's colour texture directly).
 * ``POINTS``: the cloud as GL_POINTS squares into a layer (the GPU path and the benchmark baseline).
 * ``FLAT2D``: screen-space triangles in pixel units, for the box wireframe and the gizmo overlay.
+* ``GBUF_FS``: the asset into a canonical G-buffer (colour + alpha, and the camera-frame face normal
+  facing the camera with the camera z), resampled per step by :mod:`~gizmo_gym.render.canonical`.
 """
 
 from __future__ import annotations
 
 from gizmo_gym.render.context import context_cache, get_context
 
-__all__ = ["program", "MESH_VS", "MESH_FS", "LAYER_VS", "LAYER_FS", "POINTS_VS", "POINTS_FS", "FLAT2D_VS", "FLAT2D_FS"]
+__all__ = ["program", "MESH_VS", "MESH_FS", "LAYER_VS", "LAYER_FS", "POINTS_VS", "POINTS_FS", "FLAT2D_VS", "FLAT2D_FS", "GBUF_FS"]
 
 MESH_VS = """
 #version 330
@@ -158,6 +160,24 @@ void main() {
 }
 """
 
+GBUF_FS = """
+#version 330
+in vec3 v_cam;
+in vec3 v_color;
+layout(location = 0) out vec4 f_color;
+layout(location = 1) out vec4 f_geom;    // xyz: unit face normal (camera frame) towards the camera, w: z
+void main() {
+    vec3 view = vec3(0.0, 0.0, -1.0);     // orthographic: the direction towards the camera
+    vec3 n = cross(dFdx(v_cam), dFdy(v_cam));
+    float len = length(n);
+    n = len > 1e-20 ? n / len : view;
+    if (dot(n, view) < 0.0) n = -n;
+    f_color = vec4(v_color * 1.0, 1.0);  // the uniform-colour variant substitutes u_color
+    f_geom = vec4(n, v_cam.z);
+}
+"""
+
+
 def _obs_variant(src: str, vertex_colors: bool) -> str:
     """The mesh shader for observations: no id output, and no colour varying without vertex colours."""
     out = src.replace("flat out float v_id;", "").replace("v_id = in_id;", "").replace("flat in float v_id;", "")
@@ -176,12 +196,15 @@ _SOURCES = {
     "layer": (LAYER_VS, LAYER_FS),
     "points": (POINTS_VS, POINTS_FS),
     "flat2d": (FLAT2D_VS, FLAT2D_FS),
+    "gbuf_vc": (_obs_variant(MESH_VS, True), _obs_variant(GBUF_FS, True)),
+    "gbuf_uc": (_obs_variant(MESH_VS, False), _obs_variant(GBUF_FS, False)),
 }
 
 
 def program(name: str):
     """The compiled program ``name`` on the current context: "mesh", "mesh_obs_vc" / "mesh_obs_uc"
-    (observation variants with / without vertex colours), "layer", "points", "flat2d"."""
+    (observation variants with / without vertex colours), "layer", "points", "flat2d", "gbuf_vc" /
+    "gbuf_uc" (canonical G-buffer with / without vertex colours)."""
     cache = context_cache().setdefault("programs", {})
     prog = cache.get(name)
     if prog is None:

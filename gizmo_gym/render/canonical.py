@@ -1,0 +1,203 @@
+"""Orthographic views along the asset's local axes, composited on the CPU from canonical G-buffers.
+
+An orthographic view looking along a signed local axis of the box sees the canonical asset (the mesh in
+its unit box) through a fixed linear map: the two visible local axes are scaled by the box size and the
+image is framed on them, the depth axis is scaled too. Rotation and position of the box do not enter at
+all (the camera follows the box). So the asset part of such a view is rendered here ONCE per task and
+axis, at the canonical size, into a "G-buffer" — colour, face normal and height along the view axis per
+texel — and each step only resamples it:
+
+    * texel ``(i_c, j_c)`` of output pixel ``(i, j)``: ``i_c = round(alpha_u i + beta_u)`` (separable,
+      axis-aligned), from the view's pixel scale and the size of the local axis shown as "right" / "up";
+    * shading: the canonical face normal ``n_c`` scaled by ``1 / size`` per axis and renormalised is the
+      exact face normal of the scaled mesh (a linear map sends normals through its inverse transpose),
+      lit with the same headlight and ambient term as the GL mesh shader;
+    * camera depth: ``z = dist - size_axis * h`` with ``h`` the canonical height towards the camera.
+
+The G-buffer has at least two texels per output pixel along the larger visible axis (``canonical_resolution``),
+so a silhouette lands within a quarter pixel of where a direct GL render puts it. The point-cloud splat
+(CPU, see :mod:`~gizmo_gym.render.splat`), the occlusion cue and the GL-drawn box / gizmo overlay are then
+combined per pixel by one compiled kernel (:func:`composite_view`). On llvmpipe this replaces a
+rasterisation of every asset triangle in every orthographic view (about 15 ms each for 20k triangles
+filling the view) by a resample of about 1 ms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from gizmo_gym.errors import RenderError
+from gizmo_gym.pose import AXIS_VECTORS
+
+__all__ = ["ORTHO_UP", "signed_axis", "ortho_frame", "canonical_resolution", "CanonicalView", "composite_view"]
+
+#: Signed view axis -> the local axis shown as image "up" in that orthographic view.
+ORTHO_UP = {"+x": "z", "-x": "z", "+y": "z", "-y": "z", "+z": "y", "-z": "y"}
+
+
+def signed_axis(axis: str) -> str:
+    """``"x"`` / ``"+x"`` / ``"-y"`` … normalised to the signed form ``"+x"`` (RenderError if unknown)."""
+    a = str(axis).strip().lower()
+    a = a if a[:1] in "+-" else "+" + a
+    if a not in ORTHO_UP:
+        raise RenderError(f"orthographic axis must be one of x, y, z, +x, -x, +y, -y, +z, -z; got {axis!r}")
+    return a
+
+
+def ortho_frame(axis: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Local-frame unit vectors of view ``axis``: ``(toward camera e, image up u, image right u x e)``.
+
+    The same for every pose: the orthographic camera is attached to the box.
+    """
+    a = signed_axis(axis)
+    e = np.asarray(AXIS_VECTORS[a.lstrip("+")], dtype=np.float64)
+    up = np.asarray(AXIS_VECTORS[ORTHO_UP[a]], dtype=np.float64)
+    return e, up, np.cross(up, e)
+
+
+def canonical_resolution(image_size: int, ortho_margin: float, half_width: float) -> int:
+    """Side (texels) of a canonical G-buffer: >= 2 texels per output pixel along the larger visible axis.
+
+    The larger visible box side spans ``image_size / (1 + 2 ortho_margin)`` output pixels; the G-buffer
+    covers ``2 half_width`` canonical units (a little more than the unit box).
+    """
+    return int(np.ceil(2.0 * image_size * 2.0 * half_width / (1.0 + 2.0 * ortho_margin)))
+
+
+@dataclass
+class CanonicalView:
+    """The asset seen along one signed local axis at unit size (rows top-down, image convention).
+
+    Attributes:
+        axis: signed view axis, e.g. ``"+x"``.
+        color: (R, R, 4) uint8 asset colour, alpha 255 where the asset covers the texel, 0 elsewhere.
+        normal: (R, R, 3) float32 unit face normal in the canonical camera frame, facing the camera.
+        height: (R, R) float32 canonical coordinate of the surface along the axis towards the camera.
+        half_width: half side of the square the G-buffer covers (canonical units, centred on the box).
+    """
+
+    axis: str
+    color: np.ndarray
+    normal: np.ndarray
+    height: np.ndarray
+    half_width: float
+
+    @property
+    def resolution(self) -> int:
+        return self.color.shape[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _composite_kernel(
+    g_color, g_normal, g_height, au, bu, av, bv, s_r, s_d, s_a, dist, light, ambient,
+    cloud_color, cloud_depth, has_cloud, overlay, bg, occ, occ_alpha, tol, out,
+):
+    h, w = out.shape[0], out.shape[1]
+    rc = g_color.shape[0]
+    for j in range(h):
+        vc = int(np.floor(av * j + bv + 0.5))
+        row_ok = 0 <= vc < rc
+        for i in range(w):
+            o = overlay[h - 1 - j, i]  # GL rows are bottom-up
+            if o[3] > 0:
+                out[j, i, 0] = o[0]
+                out[j, i, 1] = o[1]
+                out[j, i, 2] = o[2]
+                continue
+            cz = cloud_depth[j, i] if has_cloud else 0.0
+            asset = False
+            if row_ok:
+                uc = int(np.floor(au * i + bu + 0.5))
+                if 0 <= uc < rc and g_color[vc, uc, 3] > 0:
+                    asset = True
+            if asset:
+                za = dist - s_a * g_height[vc, uc]
+                if cz > 0.0 and cz < za - tol:
+                    for c in range(3):
+                        x = (1.0 - occ_alpha) * cloud_color[j, i, c] + occ_alpha * occ[c]
+                        out[j, i, c] = np.uint8(min(255.0, x + 0.5))
+                    continue
+                nx = g_normal[vc, uc, 0] / s_r
+                ny = g_normal[vc, uc, 1] / s_d
+                nz = g_normal[vc, uc, 2] / s_a
+                ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+                lam = 0.0
+                if ln > 0.0:
+                    lam = (nx * light[0] + ny * light[1] + nz * light[2]) / ln
+                if lam < 0.0:
+                    lam = 0.0
+                f = ambient + (1.0 - ambient) * lam
+                for c in range(3):
+                    x = g_color[vc, uc, c] * f
+                    out[j, i, c] = np.uint8(min(255.0, x + 0.5))
+            elif cz > 0.0:
+                out[j, i, 0] = cloud_color[j, i, 0]
+                out[j, i, 1] = cloud_color[j, i, 1]
+                out[j, i, 2] = cloud_color[j, i, 2]
+            else:
+                out[j, i, 0] = bg[0]
+                out[j, i, 1] = bg[1]
+                out[j, i, 2] = bg[2]
+
+
+def composite_view(
+    view: CanonicalView,
+    state,
+    camera,
+    overlay: np.ndarray,
+    *,
+    cloud: tuple[np.ndarray, np.ndarray] | None,
+    light_cam: np.ndarray,
+    ambient: float,
+    background: np.ndarray,
+    occ_color: np.ndarray,
+    occ_alpha: float,
+    occ_tol: float,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """One orthographic view: the resampled asset, the cloud, the occlusion cue and the overlay.
+
+    Args:
+        view: the G-buffer of the view's axis.
+        state: the box's :class:`~gizmo_gym.pose.PoseState` (its size and centre are used).
+        camera: the view's :class:`~gizmo_gym.render.camera.OrthoCamera`, looking along ``-view.axis``
+            of the box (as ``ObservationRenderer.ortho_camera`` builds it).
+        overlay: (H, W, 4) uint8 box / gizmo pixels in GL row order (bottom-up), alpha > 0 where drawn.
+        cloud: ``(colour (H, W, 4) uint8, camera z (H, W) float32, 0 = none)`` in image rows, or None.
+        light_cam: (3,) unit vector towards the light, camera frame.
+        ambient: ambient term of the shading.
+        background: (3,) uint8 colour of empty pixels.
+        occ_color: (3,) float colour of the occlusion cue, 0..255.
+        occ_alpha: its opacity.
+        occ_tol: the cloud must be this much (m) nearer than the asset surface to count as in front.
+        out: optional (H, W, 3) uint8 output buffer.
+
+    Returns:
+        (H, W, 3) uint8 image, rows top-down.
+    """
+    h, w = camera.height, camera.width
+    if out is None:
+        out = np.empty((h, w, 3), np.uint8)
+    e, up, right = ortho_frame(view.axis)
+    s = np.asarray(state.size, dtype=np.float64)
+    s_r, s_d, s_a = (float(s[int(np.argmax(np.abs(v)))]) for v in (right, up, e))
+    a = camera.pixels_per_metre
+    rc = view.resolution
+    a_c = rc / (2.0 * view.half_width)  # texels per canonical unit
+    au, av = a_c / (a * s_r), a_c / (a * s_d)
+    bu, bv = (rc - 1) / 2.0 - au * (w - 1) / 2.0, (rc - 1) / 2.0 - av * (h - 1) / 2.0
+    # distance of the image plane from the box centre along the axis towards the camera
+    dist = float(np.dot(camera.cam_to_world[:3, 3] - np.asarray(state.center, dtype=np.float64), -camera.cam_to_world[:3, 2]))
+    if cloud is None:
+        cc, cd, has = np.zeros((1, 1, 4), np.uint8), np.zeros((1, 1), np.float32), False
+    else:
+        cc, cd, has = cloud[0], cloud[1], True
+    _composite_kernel(
+        view.color, view.normal, view.height, au, bu, av, bv, s_r, s_d, s_a, dist,
+        np.asarray(light_cam, dtype=np.float64), float(ambient), cc, cd, has, overlay,
+        np.asarray(background, dtype=np.uint8), np.asarray(occ_color, dtype=np.float64), float(occ_alpha), float(occ_tol), out,
+    )
+    return out
