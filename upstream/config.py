@@ -146,6 +146,8 @@ class MetricsConfig:
         scene_samples: surface samples of the composed and of the true scene (each).
         object_samples: surface samples per object for the object-level metrics and BBox IoU.
         scene_fscore_m: scene F-Score threshold (the paper's 0.1 m).
+        fine_fscore_m: a second, tighter scene F-Score threshold reported as ``fscore_fine`` (not in the
+            paper: at 0.1 m, cm-scale placement errors of table-top objects barely register).
         object_fscore: object F-Score threshold, in units of the true object's box diagonal.
         match_min_iou: a node matches a true object (for its target) only above this 3D IoU.
         seed: sampling seed.
@@ -154,6 +156,7 @@ class MetricsConfig:
     scene_samples: int = 20_000
     object_samples: int = 2048
     scene_fscore_m: float = 0.1
+    fine_fscore_m: float = 0.02
     object_fscore: float = 0.05
     match_min_iou: float = 0.0
     seed: int = 0
@@ -161,7 +164,7 @@ class MetricsConfig:
     def __post_init__(self) -> None:
         if self.scene_samples < 16 or self.object_samples < 16:
             raise RunConfigError("metrics: scene_samples and object_samples must be >= 16")
-        if not (self.scene_fscore_m > 0 and self.object_fscore > 0):
+        if not (self.scene_fscore_m > 0 and self.fine_fscore_m > 0 and self.object_fscore > 0):
             raise RunConfigError("metrics: F-Score thresholds must be > 0")
 
 

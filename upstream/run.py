@@ -22,7 +22,8 @@ Per scene (``run_scene``):
    graph, next to the scene graph files;
 5. scoring with ground truth (``score_scene``): detection mAP over 3D IoU 0.05:0.05:0.50, AP@25, AP@50 of the
    object nodes' boxes; scene Chamfer (squared, both directions summed, m^2) and F-Score at 0.1 m between
-   surface samples of the composed objects and of the true objects; BBox IoU (mean axis-aligned IoU of
+   surface samples of the composed objects and of the true objects (and ``fscore_fine`` at
+   ``metrics.fine_fscore_m``, 2 cm by default, an addition); BBox IoU (mean axis-aligned IoU of
    matched pairs over the true objects) and object CD / F-Score (``upstream.scene_metrics.object_metrics``)
    on the final placements. A real capture without ground truth gets the graph, the scene and counts.
 
@@ -282,9 +283,10 @@ def score_scene(truth: SyntheticCapture, nodes: list[EvidenceBundle], placed: li
         pr_scene = np.concatenate([_world_samples(a, c, rng) for a, c in zip(placed, _area_split(m.scene_samples, pr_area))])
         pr_obj = [_world_samples(a, m.object_samples, rng) for a in placed]
         out.update(scene_reconstruction_metrics(pr_scene, gt_scene, m.scene_fscore_m))
+        out["fscore_fine"] = scene_reconstruction_metrics(pr_scene, gt_scene, m.fine_fscore_m)["fscore"]
         pairs = match_objects([a.pose for a in placed], gt_boxes, 0.0)
     else:
-        out.update({"cd_m2": float("nan"), "fscore": 0.0})
+        out.update({"cd_m2": float("nan"), "fscore": 0.0, "fscore_fine": 0.0})
         pr_obj, pairs = [], []
     out["bbox_iou"] = bbox_iou(pr_obj, gt_obj, pairs)
     out.update(object_metrics(pr_obj, gt_obj, pairs, m.object_fscore))
@@ -359,7 +361,7 @@ def run_scene(scene: SceneInput, policy: str, config: RunConfig, *, graph: Scene
     return record
 
 
-METRIC_KEYS = ("map", "ap25", "ap50", "cd_m2", "fscore", "bbox_iou", "object_cd", "object_fscore")
+METRIC_KEYS = ("map", "ap25", "ap50", "cd_m2", "fscore", "fscore_fine", "bbox_iou", "object_cd", "object_fscore")
 
 
 def summarize(records: list[dict]) -> dict:

@@ -1,13 +1,13 @@
-# The synthetic comparison of docs/results.md ("Upstream"): room scenes with YCB objects, a 40-frame
+# The synthetic comparison of docs/results.md ("Upstream"): room and clutter scenes with YCB objects, a 40-frame
 # handheld-like orbit at 160x120 with the project's depth-noise model, the oracle detector (box noise,
 # misses, category confusion, false positives), completion assets, 12-turn episodes.
 # Every key is a field of upstream.config.RunConfig (documented there).
 name: synthetic
-scenes: [0, 1, 2, 3, 4, 5, 6, 7]
+scenes: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15]
 seed: 0
 synthetic:
   base_seed: 0
-  families: [room]
+  families: [room, clutter]   # scene i is families[i % 2]
   objects_per_scene: [4, 6]
   near_duplicate_prob: 0.3
   num_frames: 40
