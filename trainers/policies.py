@@ -142,7 +142,7 @@ def generate_turns(model, processor, contexts: Sequence[Sequence[int]], images: 
         do_sample: sample (``True``) or decode greedily.
         temperature: sampling temperature.
         top_p: nucleus threshold (1.0 disables).
-        top_k: top-k (0 disables).
+        top_k: top-k (0 disables; transformers' own default would be 50, which TIS would then have to undo).
         image_cache: optional dict reused across turns so each image is preprocessed once.
         generation_config: a ready ``GenerationConfig`` (overrides the sampling arguments; max_new_tokens
             still applies).
@@ -185,7 +185,7 @@ def generate_turns(model, processor, contexts: Sequence[Sequence[int]], images: 
     if generation_config is None:
         generation_config = GenerationConfig(
             do_sample=do_sample, temperature=temperature if do_sample else None,
-            top_p=top_p if do_sample else None, top_k=(top_k or None) if do_sample else None,
+            top_p=top_p if do_sample else None, top_k=top_k if do_sample else None,  # 0 = off (not the default 50)
             pad_token_id=pad_id, eos_token_id=sorted(end_ids), suppress_tokens=[image_token_id],
         )
     with torch.no_grad():

@@ -57,8 +57,7 @@ class SFTRunConfig:
     model: str
     """Hub id (e.g. ``Qwen/Qwen2.5-VL-3B-Instruct``), local checkpoint directory, or ``tiny:DIR``."""
     dataset: str
-    """Directory written by ``datasets.Dataset.save_to_disk`` (``expert.generate --out``) with ``messages`` and
-    ``images`` columns."""
+    """``expert.generate --out`` directory (or a ``datasets.save_to_disk`` one) with ``messages`` and ``images``."""
     output_dir: str
     """Where checkpoints, ``metrics.json`` and ``final/`` (model + processor) go."""
     lora: LoraSettings = field(default_factory=LoraSettings)
@@ -132,13 +131,19 @@ def _sft_trainer_class():
 
 
 def load_dataset_dir(path: str | Path):
-    """Load a ``save_to_disk`` dataset and check it has the conversation columns."""
+    """Load a conversation set and check its columns: ``expert.generate`` output (``DIR/data/shard-*.parquet``,
+    read with the expert's own loader) or a ``datasets.save_to_disk`` directory."""
     from datasets import load_from_disk
 
     path = Path(path)
     if not path.exists():
         raise ConfigError(f"dataset {path} does not exist (write one with `python -m expert.generate --out {path}`)")
-    ds = load_from_disk(str(path))
+    if any((path / "data").glob("shard-*.parquet")):
+        from expert.generate import load_conversations
+
+        ds = load_conversations(path)
+    else:
+        ds = load_from_disk(str(path))
     missing = {"messages", "images"} - set(ds.column_names)
     if missing:
         raise ConfigError(f"dataset {path} lacks column(s) {sorted(missing)}; has {ds.column_names}")

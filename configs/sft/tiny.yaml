@@ -1,6 +1,6 @@
 # CPU demo: full fine-tuning of the tiny random-init Qwen2.5-VL (built offline into runs/tiny_vlm) on a small
 # expert set. Make the data first:
-#   python -m expert.generate --config configs/expert/tiny.yaml --num 64 --out runs/expert_tiny
+#   python -m expert.generate --config configs/data/tiny.yaml --num 64 --out runs/expert_tiny
 # then: python -m trainers.sft --config configs/sft/tiny.yaml   (~1 s a step on 2 CPU cores)
 model: tiny:runs/tiny_vlm
 dataset: runs/expert_tiny

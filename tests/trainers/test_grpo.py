@@ -90,3 +90,38 @@ def test_rollouts_are_trained_on_exactly_what_was_sampled(tiny_vlm_dir, tmp_path
     # a random model never writes a valid action: both rewards 0, the group is rejected and left unfilled
     assert m["dynamic_sampling/rejected_same_level"] == [1.0] and m["dynamic_sampling/unfilled_groups"] == [1.0]
     assert torch.all(out["advantages"] == 0)
+
+
+@pytest.mark.slow
+def test_tiny_grpo_run_moves_every_parameter_and_raises_reward(tmp_path):
+    """SFT warm start on scripted env episodes, then whole GRPO iterations with dynamic sampling on the easy
+    task variant: rejections are logged, every trainable parameter moves, the reward of the sampled rollouts
+    rises. Sizes are cut from configs/grpo/tiny.yaml to fit the slow-test budget (56 px images)."""
+    from trainers import sft
+    from trainers.warmup import ScriptedWarmup
+
+    prompt = "Align the asset. Reply with one action tag: update_pose, switch_obs, permute_axis or stop."
+    sft_cfg = sft.SFTRunConfig(
+        model=f"tiny:{tmp_path / 'tiny'}", dataset=str(tmp_path / "warmup"), output_dir=str(tmp_path / "sft"),
+        scripted_warmup=ScriptedWarmup(episodes=32, task_config=EASY, image_size=56, system_prompt=prompt),
+        learning_rate=1e-3, warmup_steps=5, max_steps=40, per_device_train_batch_size=8, save_steps=1000,
+        logging_steps=10, resume=False)
+    sft.train(sft_cfg)
+    cfg = GRPORunConfig(
+        model=str(tmp_path / "sft" / "final"), output_dir=str(tmp_path / "grpo"), iterations=6,
+        prompts_per_iteration=2, num_generations=8, per_device_train_batch_size=8, max_new_tokens_per_turn=40,
+        max_completion_length=1024, max_sampling_rounds=2, learning_rate=1e-4, save_steps=1000, resume=False,
+        env=EnvSettings(initializer="sam3d", task_config=EASY, max_turns=3, image_size=56, ortho=False,
+                        system_prompt=prompt))
+    trainer = build_trainer(cfg)
+    before = {k: p.detach().clone() for k, p in trainer.model.named_parameters() if p.requires_grad}
+    trainer.train()
+    its = trainer.iteration_log
+    assert len(its) == cfg.iterations and trainer.state.global_step == cfg.max_steps
+    assert sum(i["rejected"]["same_level"] + i["rejected"]["incomplete"] for i in its) > 0
+    still = [k for k, p in trainer.model.named_parameters() if k in before and torch.equal(before[k], p.detach())]
+    assert not still, f"trainable parameters that never moved: {still[:5]}"
+    first = sum(i["reward_all_sampled"] for i in its[:2]) / 2
+    last = sum(i["reward_all_sampled"] for i in its[-2:]) / 2
+    print(f"reward of all sampled rollouts: first two iterations {first:.3f}, last two {last:.3f}")
+    assert last > first + 0.05

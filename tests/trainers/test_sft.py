@@ -127,3 +127,29 @@ def test_sft_learns_the_action_syntax(tiny_vlm_dir, tmp_path):
     assert losses[-1] < 0.5 * losses[0]
     unchanged = [k for k, p in model.named_parameters() if p.requires_grad and torch.equal(before[k], p.detach())]
     assert not unchanged, f"parameters that did not move: {unchanged[:5]}"
+
+
+@pytest.mark.slow
+def test_sft_trains_on_expert_generated_conversations(tiny_vlm_dir, tmp_path):
+    """The real data path: a few ``expert.generate`` conversations (with injected turns) load, their injected
+    turns get no loss, and a couple of SFT steps run on them."""
+    from expert.generate import DataConfig, generate
+
+    cfg = DataConfig(num=4, seed=0, image_size=56, max_turns=4, ortho=False, inject=True, inject_prob=0.6,
+                     shard_size=4, image_format="jpeg", workers=1)
+    generate(cfg, tmp_path / "expert", progress=False)
+    from trainers.sft import load_dataset_dir
+
+    ds = load_dataset_dir(tmp_path / "expert")
+    assert len(ds) == 4
+    run = train(_cfg(tiny_vlm_dir, tmp_path / "run", dataset=str(tmp_path / "expert"), max_steps=2,
+                     per_device_train_batch_size=2, save_steps=100))
+    assert run["global_step"] == 2 and all(0 < s < 1 for s in run["supervised_token_share"])
+    trainer = build_trainer(_cfg(tiny_vlm_dir, tmp_path / "run2", dataset=str(tmp_path / "expert"), max_steps=1))
+    tok = trainer.processing_class.tokenizer
+    batch = trainer.data_collator([ds[i] for i in range(len(ds))])
+    for i, row in enumerate(ds):
+        labels = batch["labels"][i]
+        supervised = tok.decode(labels[labels != -100].tolist())
+        trained = [m["content"][0]["text"] for m in row["messages"] if m["role"] == "assistant" and m["train"]]
+        assert supervised == "".join(t + "<|im_end|>" for t in trained)
