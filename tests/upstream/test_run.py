@@ -219,3 +219,16 @@ def test_bad_capture_specs():
         load_scenes("synthetic:x", cfg)
     with pytest.raises(CaptureError, match="neither"):
         load_scenes("/no/such/folder", cfg)
+
+
+def test_keyframe_benchmark_rows_compare_equal_counts(tiny):
+    from upstream.bench_synthetic import keyframe_rows, keyframe_table
+
+    cfg, scene, _ = tiny
+    (row,) = keyframe_rows(scene, cfg, [0.6])
+    assert len(row["geo_keyframes"]) == len(row["uniform_keyframes"]) == row["n_keyframes"]
+    assert row["geo_keyframes"][0] == row["uniform_keyframes"][0] == 0
+    for name in ("geo", "uniform"):
+        assert 0.0 <= row[f"{name}_worst"] <= row[f"{name}_coverage"] <= 1.0
+        assert 0.0 <= row[f"{name}_map"] <= 1.0
+    assert "| 0.60 |" in keyframe_table([row], [0.6])
