@@ -63,10 +63,14 @@ def get_context():
     with _lock:
         if _ctx is not None and _ctx_pid == os.getpid():
             return _ctx
-        if _ctx is not None:  # inherited through fork: unusable here; drop without touching the driver
-            _ctx = None
-            _cache.clear()
-            _generation += 1
+        if _ctx is not None:  # inherited through fork: unusable here, and creating another one hangs
+            # inside Mesa (the parent's driver threads do not exist in the child). Fail loudly instead.
+            raise RenderError(
+                "this process was forked from one that already had an OpenGL context, and Mesa cannot start "
+                "a new one after fork; start worker processes with 'spawn' (e.g. gymnasium.make_vec(..., "
+                "vectorization_mode='async', vector_kwargs={'context': 'spawn'})) or create the vector env "
+                "before rendering anything in the parent"
+            )
         try:
             import moderngl
         except ImportError as exc:  # pragma: no cover - moderngl is a hard dependency
