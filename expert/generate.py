@@ -117,11 +117,7 @@ def _task_for(env, cfg: DataConfig, i: int):
     seed = _conv_seed(cfg, i)
     if cfg.tasks is not None:
         task = env._task_list[i % len(env._task_list)]
-        rng = np.random.default_rng(seed)
-        from gizmo_gym.env import _observed_target_points
-
-        x0 = T.make_initial_pose(init, task.target, rng, observed_points=_observed_target_points(task))
-        return task.with_initial(x0, init)
+        return task.with_initial(T.initial_pose_for_task(task, init, np.random.default_rng(seed)), init)
     return T.generate_task(dataclasses.replace(env._gen_config, initializer=init), seed)
 
 

@@ -189,7 +189,7 @@ class GizmoPlacementEnv(gym.Env):
                 raise TaskError("exclude_symmetric=True but every generated task was symmetric")
         if self.initializer is not None and task.initializer != self.initializer:
             rng = np.random.default_rng(int(self.np_random.integers(2**63 - 1)))
-            x0 = T.make_initial_pose(self.initializer, task.target, rng, observed_points=_observed_target_points(task))
+            x0 = T.initial_pose_for_task(task, self.initializer, rng)
             task = task.with_initial(x0, self.initializer)
         return task
 
@@ -358,13 +358,3 @@ def _stable_seed(text: str) -> int:
 
     return zlib.crc32(text.encode()) & 0xFFFFFFFF
 
-
-def _observed_target_points(task) -> np.ndarray | None:
-    """World points of the target seen in the main view (depth inside the mask), for ``any6d``."""
-    from gizmo_gym.tasks.capture import backproject
-
-    if not task.frames or task.frames[0].mask is None:
-        return None
-    f = task.frames[0]
-    pts, _ = backproject(f.depth, f.K, f.cam_to_world, mask=f.mask)
-    return pts if len(pts) else None

@@ -21,11 +21,11 @@ _LAZY = {
     "TaskGenConfig": "gizmo_gym.tasks.generate",
     "default_config": "gizmo_gym.tasks.generate",
     "generate_task": "gizmo_gym.tasks.generate",
-    "observed_target_points": "gizmo_gym.tasks.generate",
+    "observed_target_points": "gizmo_gym.tasks.initializers",
     "DepthNoise": "gizmo_gym.tasks.capture",
     "load_ycbv_tasks": "gizmo_gym.tasks.real",
     "load_bop_scene": "gizmo_gym.tasks.real",
-    "initial_pose_for_task": "gizmo_gym.tasks.real",
+    "initial_pose_for_task": "gizmo_gym.tasks.initializers",
 }
 
 

@@ -259,3 +259,11 @@ def fuse_frames(depths, rgbs, Ks, cam_to_worlds, *, voxel_m: float = 0.005, max_
         keep = np.sort(rng.choice(len(p), size=max_points, replace=False))
         p, c = p[keep], c[keep]
     return p, c
+
+
+def box_of_mask(mask: np.ndarray) -> np.ndarray | None:
+    """The 2D box ``[x1, y1, x2, y2]`` (x2, y2 exclusive) of a boolean mask, or None when it is empty."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], dtype=np.float64)

@@ -28,9 +28,9 @@ import numpy as np
 
 from gizmo_gym.errors import TaskError
 from gizmo_gym.pose import PoseState
-from gizmo_gym.tasks.capture import DepthNoise, apply_depth_noise, backproject, fuse_frames, intrinsics, orbit_trajectory, project_points
+from gizmo_gym.tasks.capture import DepthNoise, apply_depth_noise, backproject, box_of_mask, fuse_frames, intrinsics, orbit_trajectory, project_points
 from gizmo_gym.tasks.format import Frame, Task
-from gizmo_gym.tasks.initializers import INITIALIZERS, InitializerConfig, make_initial_pose
+from gizmo_gym.tasks.initializers import INITIALIZERS, InitializerConfig, make_initial_pose, observed_target_points  # noqa: F401 (re-exported)
 from gizmo_gym.tasks.meshes import COLOR_NAMES, YCB_LICENSE, procedural_colors, sample_surface, ycb_category, ycb_display_name, ycb_symmetry
 from gizmo_gym.tasks.mismatch import MISMATCHES, make_asset
 from gizmo_gym.tasks.scenes import FAMILIES, SceneLayout, build_layout, default_object_pool
@@ -263,17 +263,8 @@ def _build_scene(config: TaskGenConfig, scene_index: int, attempt: int) -> _Scen
 # tasks
 
 
-def observed_target_points(task: Task, frame_index: int = 0) -> np.ndarray:
-    """World points of the target seen in ``task.frames[frame_index]`` (valid depth inside the mask)."""
-    f = task.frames[frame_index]
-    if f.mask is None:
-        raise TaskError(f"frames[{frame_index}].mask: needed for the target's observed points")
-    return backproject(f.depth, f.K, f.cam_to_world, f.mask)[0]
 
 
-def _box_of_mask(mask: np.ndarray) -> np.ndarray:
-    ys, xs = np.nonzero(mask)
-    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], dtype=np.float64)
 
 
 def _referring_text(scene: _Scene, obj_idx: int, frame: int) -> str:
@@ -318,7 +309,7 @@ def generate_task(config: TaskGenConfig, seed: int) -> Task:
     for f in order:
         mask = scene.ids[f] == obj_idx
         frames.append(Frame(rgb=scene.rgbs[f], depth=scene.depths[f], K=scene.K.copy(), cam_to_world=scene.poses[f].copy(),
-                            mask=mask, box2d=_box_of_mask(mask)))
+                            mask=mask, box2d=box_of_mask(mask)))
 
     target: PoseState = obj.pose
     observed = backproject(frames[0].depth, frames[0].K, frames[0].cam_to_world, frames[0].mask)[0]

@@ -158,3 +158,19 @@ def make_initial_pose(name: str, target: PoseState, rng: np.random.Generator, *,
         ds = np.exp(rng.normal(0, cfg.sam3d_log_scale, 3))
         return _pose(p + r @ dp, r @ q, s * ds)
     raise TaskError(f"initializer: unknown name {name!r}; expected one of {list(INITIALIZERS)}")
+
+
+def observed_target_points(task, frame_index: int = 0) -> np.ndarray:
+    """World points of the target seen in ``task.frames[frame_index]`` (valid depth inside the mask)."""
+    from gizmo_gym.tasks.capture import backproject
+
+    f = task.frames[frame_index]
+    if f.mask is None:
+        raise TaskError(f"frames[{frame_index}].mask: needed for the target's observed points")
+    return backproject(f.depth, f.K, f.cam_to_world, f.mask)[0]
+
+
+def initial_pose_for_task(task, name: str, rng: np.random.Generator, config: InitializerConfig | None = None) -> PoseState:
+    """``make_initial_pose`` for an existing task (``any6d`` uses the main view's depth inside the mask)."""
+    observed = observed_target_points(task) if task.frames and task.frames[0].mask is not None else None
+    return make_initial_pose(name, task.target, rng, observed_points=observed, config=config)

@@ -22,9 +22,9 @@ import numpy as np
 
 from gizmo_gym.errors import GizmoError, TaskError
 from gizmo_gym.pose import PoseState, orthonormalize
-from gizmo_gym.tasks.capture import backproject, fuse_frames, project_points
+from gizmo_gym.tasks.capture import backproject, box_of_mask, fuse_frames, project_points
 from gizmo_gym.tasks.format import Frame, Task
-from gizmo_gym.tasks.initializers import InitializerConfig, make_initial_pose
+from gizmo_gym.tasks.initializers import InitializerConfig, initial_pose_for_task, make_initial_pose  # noqa: F401 (re-exported)
 from gizmo_gym.tasks.meshes import canonicalize, detect_symmetry, load_ycb, procedural_colors, sample_surface, ycb_display_name, ycb_symmetry
 from gizmo_gym.tasks.mismatch import make_asset
 from gizmo_gym.tasks.meshes import MeshData
@@ -46,13 +46,6 @@ def default_ycbv_root() -> Path:
     return Path(__file__).resolve().parents[2] / ".." / "shared" / "realdata" / "ycbv"
 
 
-def initial_pose_for_task(task: Task, name: str, rng: np.random.Generator, config: InitializerConfig | None = None) -> PoseState:
-    """``make_initial_pose`` for an existing task (``any6d`` uses the main view's depth inside the mask)."""
-    observed = None
-    f = task.frames[0]
-    if f.mask is not None:
-        observed = backproject(f.depth, f.K, f.cam_to_world, f.mask)[0]
-    return make_initial_pose(name, task.target, rng, observed_points=observed, config=config)
 
 
 def _read_png(path: Path) -> np.ndarray:
@@ -64,11 +57,6 @@ def _read_png(path: Path) -> np.ndarray:
         return np.array(im)
 
 
-def _box_of_mask(mask: np.ndarray) -> np.ndarray | None:
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return None
-    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], dtype=np.float64)
 
 
 def _scene_cloud(depth, rgb, K, c2w, voxel_m, max_points, rng):
@@ -159,7 +147,7 @@ def load_ycbv_tasks(root: str | Path | None = None, initializer: str = "boxer", 
             verts, faces, minfo = _real_asset(mismatch, name, MeshData(canon, mesh.faces), mismatch_level, rng, observed, target, c2w)
             box = boxes.get(name)
             if box is None:
-                box = _box_of_mask(mask)
+                box = box_of_mask(mask)
             tasks.append(Task(
                 task_id=f"ycbv-{fid}-{name}",
                 scene_points=pts, scene_colors=cols,
@@ -326,7 +314,7 @@ def load_bop_scene(scene_dir: str | Path, models_dir: str | Path, *, initializer
             tasks.append(Task(
                 task_id=f"bop-{name}-{scene_dir.name}-{im_id:06d}-{gi:03d}",
                 scene_points=pts, scene_colors=cols,
-                frames=[Frame(rgb=rgb, depth=depth, K=K.copy(), cam_to_world=c2w.copy(), mask=mask, box2d=_box_of_mask(mask))],
+                frames=[Frame(rgb=rgb, depth=depth, K=K.copy(), cam_to_world=c2w.copy(), mask=mask, box2d=box_of_mask(mask))],
                 category=f"object {obj_id}", referring_text=f"object {obj_id}",
                 asset_vertices=verts, asset_faces=faces, asset_colors=_asset_colors(verts, rng),
                 target=target,

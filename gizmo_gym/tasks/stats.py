@@ -19,7 +19,7 @@ from gizmo_gym.pose import transform_points
 from gizmo_gym.tasks.format import Task
 from gizmo_gym.tasks.initializers import INITIALIZERS, InitializerConfig
 from gizmo_gym.tasks.meshes import sample_surface
-from gizmo_gym.tasks.real import initial_pose_for_task
+from gizmo_gym.tasks.initializers import initial_pose_for_task
 
 __all__ = ["initializer_statistics", "mismatch_statistics", "set_statistics", "format_statistics"]
 
