@@ -93,46 +93,47 @@ class CanonicalView:
 @numba.njit(cache=True, nogil=True)
 def _composite_kernel(
     g_color, g_normal, g_height, au, bu, av, bv, s_r, s_d, s_a, dist, light, ambient,
-    cloud_color, cloud_depth, has_cloud, overlay, bg, occ, occ_alpha, tol, out,
+    cloud_color, cloud_depth, has_cloud, overlay, bg, occ, occ_alpha, tol, cap, out,
 ):
     h, w = out.shape[0], out.shape[1]
     rc = g_color.shape[0]
+    cols = np.empty(w, np.int64)  # canonical texel column of each output column (-1: outside)
+    for i in range(w):
+        uc = int(np.floor(au * i + bu + 0.5))
+        cols[i] = uc if 0 <= uc < rc else -1
+    l0, l1, l2 = light[0] / s_r, light[1] / s_d, light[2] / s_a  # n_scaled . light = (n / s) . light
+    q0, q1, q2 = 1.0 / (s_r * s_r), 1.0 / (s_d * s_d), 1.0 / (s_a * s_a)
+    keep = 1.0 - occ_alpha
+    g0, g1, g2 = occ_alpha * occ[0] + 0.5, occ_alpha * occ[1] + 0.5, occ_alpha * occ[2] + 0.5
     for j in range(h):
         vc = int(np.floor(av * j + bv + 0.5))
         row_ok = 0 <= vc < rc
+        oj = h - 1 - j  # GL rows are bottom-up
         for i in range(w):
-            o = overlay[h - 1 - j, i]  # GL rows are bottom-up
-            if o[3] > 0:
-                out[j, i, 0] = o[0]
-                out[j, i, 1] = o[1]
-                out[j, i, 2] = o[2]
+            if overlay[oj, i, 3] > 0:
+                out[j, i, 0] = overlay[oj, i, 0]
+                out[j, i, 1] = overlay[oj, i, 1]
+                out[j, i, 2] = overlay[oj, i, 2]
                 continue
-            cz = cloud_depth[j, i] if has_cloud else 0.0
-            asset = False
-            if row_ok:
-                uc = int(np.floor(au * i + bu + 0.5))
-                if 0 <= uc < rc and g_color[vc, uc, 3] > 0:
-                    asset = True
-            if asset:
-                za = dist - s_a * g_height[vc, uc]
-                if cz > 0.0 and cz < za - tol:
-                    for c in range(3):
-                        x = (1.0 - occ_alpha) * cloud_color[j, i, c] + occ_alpha * occ[c]
-                        out[j, i, c] = np.uint8(min(255.0, x + 0.5))
-                    continue
-                nx = g_normal[vc, uc, 0] / s_r
-                ny = g_normal[vc, uc, 1] / s_d
-                nz = g_normal[vc, uc, 2] / s_a
-                ln = np.sqrt(nx * nx + ny * ny + nz * nz)
-                lam = 0.0
-                if ln > 0.0:
-                    lam = (nx * light[0] + ny * light[1] + nz * light[2]) / ln
-                if lam < 0.0:
-                    lam = 0.0
-                f = ambient + (1.0 - ambient) * lam
-                for c in range(3):
-                    x = g_color[vc, uc, c] * f
-                    out[j, i, c] = np.uint8(min(255.0, x + 0.5))
+            cz = cloud_depth[j, i] if has_cloud else np.float32(0.0)
+            uc = cols[i] if row_ok else -1
+            if uc >= 0 and g_color[vc, uc, 3] > 0:
+                nx, ny, nz = float(g_normal[vc, uc, 0]), float(g_normal[vc, uc, 1]), float(g_normal[vc, uc, 2])
+                n2 = nx * nx * q0 + ny * ny * q1 + nz * nz * q2
+                if cz > 0.0:
+                    # tolerance along the surface normal -> along the view ray: / cos, at most cap
+                    cos = abs(nz / s_a) / np.sqrt(n2) if n2 > 0.0 else 1.0
+                    t = tol / cos if cos * cap > tol else cap
+                    if cz < dist - s_a * g_height[vc, uc] - t:
+                        out[j, i, 0] = np.uint8(min(255.0, keep * cloud_color[j, i, 0] + g0))
+                        out[j, i, 1] = np.uint8(min(255.0, keep * cloud_color[j, i, 1] + g1))
+                        out[j, i, 2] = np.uint8(min(255.0, keep * cloud_color[j, i, 2] + g2))
+                        continue
+                lam = (nx * l0 + ny * l1 + nz * l2) / np.sqrt(n2) if n2 > 0.0 else 0.0
+                f = ambient + (1.0 - ambient) * max(lam, 0.0)
+                out[j, i, 0] = np.uint8(min(255.0, g_color[vc, uc, 0] * f + 0.5))
+                out[j, i, 1] = np.uint8(min(255.0, g_color[vc, uc, 1] * f + 0.5))
+                out[j, i, 2] = np.uint8(min(255.0, g_color[vc, uc, 2] * f + 0.5))
             elif cz > 0.0:
                 out[j, i, 0] = cloud_color[j, i, 0]
                 out[j, i, 1] = cloud_color[j, i, 1]
@@ -156,6 +157,7 @@ def composite_view(
     occ_color: np.ndarray,
     occ_alpha: float,
     occ_tol: float,
+    occ_cap: float | None = None,
     out: np.ndarray | None = None,
 ) -> np.ndarray:
     """One orthographic view: the resampled asset, the cloud, the occlusion cue and the overlay.
@@ -172,7 +174,9 @@ def composite_view(
         background: (3,) uint8 colour of empty pixels.
         occ_color: (3,) float colour of the occlusion cue, 0..255.
         occ_alpha: its opacity.
-        occ_tol: the cloud must be this much (m) nearer than the asset surface to count as in front.
+        occ_tol: the cloud must be this much (m) in front of the asset surface, measured along the
+            surface normal (so ``occ_tol / cos`` along the view ray), to count as in front of it ...
+        occ_cap: ... but never more than this along the ray (m); default ``occ_tol`` (no slope term).
         out: optional (H, W, 3) uint8 output buffer.
 
     Returns:
@@ -198,6 +202,7 @@ def composite_view(
     _composite_kernel(
         view.color, view.normal, view.height, au, bu, av, bv, s_r, s_d, s_a, dist,
         np.asarray(light_cam, dtype=np.float64), float(ambient), cc, cd, has, overlay,
-        np.asarray(background, dtype=np.uint8), np.asarray(occ_color, dtype=np.float64), float(occ_alpha), float(occ_tol), out,
+        np.asarray(background, dtype=np.uint8), np.asarray(occ_color, dtype=np.float64), float(occ_alpha), float(occ_tol),
+        float(occ_tol if occ_cap is None else max(occ_cap, occ_tol)), out,
     )
     return out

@@ -112,7 +112,14 @@ class ObservationRenderer:
         crop_margin: the cloud in orthographic views is cropped to the box grown by
             ``crop_margin * max(size)`` on every side.
         occlusion_alpha: opacity of the green occlusion layer.
-        occlusion_tolerance: the cloud must be this much (m) in front of the asset surface to count.
+        occlusion_tolerance: floor (m) of the occlusion tolerance: the cloud must be at least this much
+            nearer than the asset surface to show the green cue.
+        occlusion_rel_tolerance: the tolerance grows to this fraction of the box's depth extent along
+            the view (its size along the axis of an orthographic view).
+        occlusion_spacing_tolerance: ... and to this many point radii (a splat square on a surface
+            inclined at up to atan of this value stays within the tolerance of that surface).
+            The tolerance is a distance from the asset surface along its normal; along the view ray it
+            is ``tolerance / cos(normal, view)``, at most ``occlusion_slope_cap`` x the depth extent.
         occlusion_color: (3,) uint8 colour of the occlusion layer.
         cull_back_faces: skip triangles facing away from the camera (about 2x faster on llvmpipe).
             Only correct for a closed, consistently outward-wound mesh; None = decide by checking that.
@@ -140,7 +147,10 @@ class ObservationRenderer:
         ortho_margin: float = 0.15,
         crop_margin: float = 0.25,
         occlusion_alpha: float = 0.45,
-        occlusion_tolerance: float = 0.01,
+        occlusion_tolerance: float = 0.005,
+        occlusion_rel_tolerance: float = 0.1,
+        occlusion_spacing_tolerance: float = 2.0,
+        occlusion_slope_cap: float = 0.5,
         occlusion_color=(0, 255, 0),
         cull_back_faces: bool | None = None,
     ):
@@ -201,7 +211,12 @@ class ObservationRenderer:
             background=np.asarray(background, dtype=np.float32) / 255.0,
             occ_color=tuple(float(c) / 255.0 for c in occlusion_color) + (float(occlusion_alpha),),
             occ_tol=float(occlusion_tolerance),
+            occ_rel=float(occlusion_rel_tolerance),
+            occ_spacing=float(occlusion_spacing_tolerance),
+            occ_cap=float(occlusion_slope_cap),
         )
+        if min(self._options["occ_tol"], self._options["occ_rel"], self._options["occ_spacing"], self._options["occ_cap"]) < 0:
+            raise RenderError("occlusion tolerances must be >= 0")
         self.ortho_margin, self.crop_margin = float(ortho_margin), float(crop_margin)
         self.cache_static_layers = bool(cache_static_layers)
         self._cloud_splat = cloud_splat
@@ -526,7 +541,7 @@ class ObservationRenderer:
                     mesh["u_ortho"].value = isinstance(t.camera, OrthoCamera)
                     mesh["u_use_layer"].value = layer is not None
                     mesh["u_tile_origin"].value = (i * S, 0)
-                    mesh["u_occ_tol"].value = self._occlusion_tolerance(st, t.camera)
+                    mesh["u_occ_tol"].value, mesh["u_occ_cap"].value = self.occlusion_tolerance(st, t.camera)
                     if self.cull_back_faces:
                         ctx.enable(moderngl.CULL_FACE)
                     gpu["asset_vao"].render(moderngl.TRIANGLES)
@@ -551,7 +566,7 @@ class ObservationRenderer:
                         canon[t.axis], st, t.camera, np.ascontiguousarray(tile), cloud=cloud,
                         light_cam=DEFAULT_LIGHT_CAM, ambient=_AMBIENT, background=self._bg_rgba[:3],
                         occ_color=np.asarray(self._options["occ_color"][:3]) * 255.0, occ_alpha=self._options["occ_color"][3],
-                        occ_tol=self._occlusion_tolerance(st, t.camera),
+                        occ_tol=self.occlusion_tolerance(st, t.camera)[0], occ_cap=self.occlusion_tolerance(st, t.camera)[1],
                     )
                 else:
                     img = np.ascontiguousarray(tile[::-1, :, :3])
@@ -570,9 +585,33 @@ class ObservationRenderer:
         out.extend((c, done[c].copy()) for c in ortho_captions)
         return out
 
-    def _occlusion_tolerance(self, state: PoseState, camera) -> float:
-        """How much nearer (m) than the asset surface the cloud must be to count as in front of it."""
-        return self._options["occ_tol"]
+    def occlusion_tolerance(self, state: PoseState, camera) -> tuple[float, float]:
+        """How far (m) in front of the asset surface the cloud must be to show the occlusion cue.
+
+        Returns ``(tol, cap)``: a cloud point counts as in front of an asset pixel when it is nearer than
+        the surface by more than ``min(tol / cos(theta), cap)`` along the view ray, ``theta`` the angle
+        between the surface normal and the view direction (so ``tol`` is a distance from the surface):
+
+            * ``tol = max(occlusion_tolerance, occlusion_rel_tolerance * extent,
+              occlusion_spacing_tolerance * point_radius)``;
+            * ``cap = max(tol, occlusion_slope_cap * extent)``;
+
+        with ``extent`` the box's depth extent along the viewing direction through its centre
+        (``sum_i s_i |d . R e_i|``; its size along the axis in an orthographic view). The object's own
+        points (depth noise, a slightly different shape, splats on steep walls seen edge-on) then do not
+        mark an asset lying on them, while anything clearly in front still does.
+        """
+        st = as_pose(state)
+        if isinstance(camera, OrthoCamera):
+            d = camera.cam_to_world[:3, 2]
+        else:
+            d = st.center - camera.position
+            n = float(np.linalg.norm(d))
+            d = d / n if n > 0 else camera.cam_to_world[:3, 2]
+        extent = float(np.abs(d @ st.rotation) @ st.size)
+        o = self._options
+        tol = max(o["occ_tol"], o["occ_rel"] * extent, o["occ_spacing"] * self.point_radius)
+        return tol, max(tol, o["occ_cap"] * extent)
 
     def release(self) -> None:
         """Free this renderer's GPU objects (the shared context stays; see ``release_context``)."""

@@ -3,7 +3,8 @@
 * ``MESH``: triangles, flat Lambert shading from screen-space derivatives (no normals needed, works for
   any indexed mesh, two-sided), camera-frame depth and an object id in extra colour attachments, and the
   occlusion cue: when a point-cloud layer is bound, a fragment lying behind the cloud depth of its pixel
-  shows the cloud colour under a semi-transparent green layer instead of the asset.
+  by more than ``min(u_occ_tol / cos(normal, view), u_occ_cap)`` shows the cloud colour under a
+  semi-transparent green layer instead of the asset.
 * ``LAYER``: a full-viewport pass, drawn before the asset without depth test, that copies a point-cloud
   layer (colour + camera depth textures) into the framebuffer (the GL-points path; the CPU path writes
   the splatted tile into the framebuffer's colour texture directly).
@@ -47,7 +48,8 @@ uniform bool u_use_layer;     // occlusion cue against a point-cloud layer
 uniform sampler2D u_layer_color;
 uniform sampler2D u_layer_depth;   // camera z of the cloud, 0 = no point
 uniform ivec2 u_tile_origin;       // viewport origin in the framebuffer (window pixels)
-uniform float u_occ_tol;           // metres: the cloud must be this much in front to count
+uniform float u_occ_tol;           // metres: the cloud must be this much in front of the surface ...
+uniform float u_occ_cap;           // ... measured along the surface normal, so along the ray up to this
 uniform vec4 u_occ_color;          // rgb + alpha of the green layer
 in vec3 v_cam;
 in vec3 v_color;
@@ -67,7 +69,8 @@ void main() {
     if (u_use_layer) {
         ivec2 px = ivec2(gl_FragCoord.xy) - u_tile_origin;
         float cz = texelFetch(u_layer_depth, px, 0).r;
-        if (cz > 0.0 && cz < v_cam.z - u_occ_tol) {
+        float tol = min(u_occ_tol / max(dot(n, view), 1e-3), u_occ_cap);
+        if (cz > 0.0 && cz < v_cam.z - tol) {
             vec3 cloud = texelFetch(u_layer_color, px, 0).rgb;
             f_color = vec4(mix(cloud, u_occ_color.rgb, u_occ_color.a), 1.0);
         }

@@ -295,3 +295,57 @@ def test_morton_order_is_a_locality_preserving_permutation():
     step_sorted = np.linalg.norm(np.diff(p[o], axis=0), axis=1).mean()
     step_random = np.linalg.norm(np.diff(p, axis=0), axis=1).mean()
     assert step_sorted < 0.2 * step_random
+
+
+def _ellipsoid(subdivisions):
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=subdivisions)
+    v = m.vertices * [1.0, 0.8, 1.2]  # not a sphere: steep walls and grazing views in every ortho view
+    return (v - v.min(0)) / (v.max(0) - v.min(0)) - 0.5, m.faces
+
+
+@pytest.mark.parametrize("splat", ["cpu", "gl"])
+def test_asset_on_its_own_surface_points_shows_almost_no_cue(splat):
+    """At the target pose the object's own (noisy) surface points must not paint the asset green."""
+    from gizmo_gym.pose import transform_points
+
+    state = PoseState(center=[0.05, 0.1, 1.0], rotation=euler_zxy_matrix(20.0, 10.0, -15.0), size=[0.3, 0.22, 0.26])
+    v, f = _ellipsoid(3)
+    fine, _ = _ellipsoid(5)
+    rng = np.random.default_rng(0)
+    own = transform_points(state, fine) + rng.normal(0.0, 0.001, (len(fine), 3))  # 1 mm depth noise
+    back = wall_points(3.0, spacing=0.05)
+    pts = np.vstack([own, back])
+    cols = np.full(pts.shape, 128, np.uint8)
+    frame = (np.full((240, 320, 3), 90, np.uint8), K, capture_pose())
+    MAG = (255, 0, 255)
+
+    def cue_fraction(**tol):
+        r = ObservationRenderer(pts, cols, v, f, None, [frame], image_size=S, background=BG, cloud_splat=splat,
+                                occlusion_color=MAG, occlusion_alpha=1.0, **tol)
+        bare = ObservationRenderer(back, cols[: len(back)], v, f, None, [frame], image_size=S, background=BG, cloud_splat=splat)
+        out = []
+        for (cap, img), (_, ref) in zip(r.render_views(state)[1:], bare.render_views(state)[1:]):
+            asset = ~color_mask(ref, BG) & ~color_mask(ref, (128, 128, 128))
+            out.append(color_mask(img, MAG).sum() / max(asset.sum(), 1))
+        return np.array(out)
+
+    with_tol = cue_fraction()
+    assert (with_tol <= 0.01).all()
+    # the same scene with no tolerance at all does light up: the check above can fail
+    bare_cue = cue_fraction(occlusion_tolerance=0.0, occlusion_rel_tolerance=0.0, occlusion_spacing_tolerance=0.0, occlusion_slope_cap=0.0)
+    assert bare_cue.max() > 0.05
+
+
+def test_occlusion_tolerance_scales_with_the_object():
+    pts, cols = far_points()
+    r = make_renderer(pts, cols, occlusion_tolerance=0.002, occlusion_rel_tolerance=0.1, occlusion_spacing_tolerance=0.0, occlusion_slope_cap=0.5)
+    small = PoseState(STATE.center, np.eye(3), [0.1, 0.2, 0.3])
+    big = PoseState(STATE.center, np.eye(3), [1.0, 2.0, 3.0])
+    for axis, i in (("+x", 0), ("-y", 1), ("+z", 2)):
+        tol, cap = r.occlusion_tolerance(small, r.ortho_camera(small, axis))
+        assert tol == pytest.approx(0.1 * small.size[i]) and cap == pytest.approx(0.5 * small.size[i])
+        assert r.occlusion_tolerance(big, r.ortho_camera(big, axis))[0] == pytest.approx(0.1 * big.size[i])
+    tiny = PoseState(STATE.center, np.eye(3), [0.01, 0.01, 0.01])
+    assert r.occlusion_tolerance(tiny, r.main_camera(0))[0] == pytest.approx(0.002)  # the floor
