@@ -173,10 +173,10 @@ class ICPConfig:
     """
 
     hypotheses: str = "relabel"
-    model_points: int = 600
-    max_observed: int = 800
-    coarse_iters: int = 12
-    refine_iters: int = 30
+    model_points: int = 400
+    max_observed: int = 500
+    coarse_iters: int = 8
+    refine_iters: int = 20
     keep: int = 3
     start_margin: float = 0.2
     trim: float = 0.9
@@ -421,7 +421,7 @@ class ICPPolicy(BaselinePolicy):
         return self._cache[key]
 
     def _register(self, env, state: PoseState) -> None:
-        from gizmo_gym.tasks.generate import observed_target_points
+        from gizmo_gym.tasks import observed_target_points
 
         task = env.unwrapped.task
         try:

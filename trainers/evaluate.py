@@ -216,7 +216,7 @@ class TaskSource:
 def _initial_pose(task, k: int, name: str, seed: int):
     """``x0`` of task ``k`` under initializer ``name`` (the draw of ``tasks.stats.initializer_statistics``)."""
     from gizmo_gym.tasks import INITIALIZERS
-    from gizmo_gym.tasks.real import initial_pose_for_task
+    from gizmo_gym.tasks import initial_pose_for_task
 
     if name == "stored":
         return task.initial, task.initializer
