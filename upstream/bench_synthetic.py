@@ -7,7 +7,8 @@
    same seed, everything else equal).
 2. The loop: on the Eq. 1 parse at the config's threshold, the expert placing every asset against noop
    placement (assets left at their representative boxes): scene F-Score @0.1 m (and @``fine_fscore_m``),
-   scene Chamfer (squared, both directions summed), BBox IoU, object CD / F-Score.
+   scene Chamfer (squared, both directions summed), the same three on matched objects only (placement
+   without detection errors), BBox IoU, object CD / F-Score.
 
 Means over scenes are reported with the per-scene rows in the JSON. Usage::
 
@@ -95,12 +96,14 @@ def keyframe_table(rows, thresholds) -> str:
     return head + "\n".join(lines) + "\n"
 
 
-LOOP_KEYS = ("fscore", "fscore_fine", "cd_m2", "bbox_iou", "object_cd", "object_fscore")
+LOOP_KEYS = ("fscore", "fscore_fine", "cd_m2", "fscore_matched", "fscore_fine_matched", "cd_m2_matched", "bbox_iou",
+             "object_cd", "object_fscore")
 
 
 def loop_table(records) -> str:
-    head = ("| placement | scene F-Score @0.1 m | scene F-Score @2 cm | scene CD (m², sum of both directions) "
-            "| BBox IoU | object CD | object F-Score | mean final 3D IoU (matched) |\n|---|---|---|---|---|---|---|---|\n")
+    head = ("| placement | scene F-Score @0.1 m | scene F-Score @2 cm | scene CD (m²) | matched F @0.1 m | matched F @2 cm "
+            "| matched CD (m²) | BBox IoU | object CD | object F-Score | mean final 3D IoU (matched) |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|\n")
     lines = []
     for policy in ("expert", "noop"):
         recs = [r for r in records if r["policy"] == policy]

@@ -23,7 +23,8 @@ Per scene (``run_scene``):
 5. scoring with ground truth (``score_scene``): detection mAP over 3D IoU 0.05:0.05:0.50, AP@25, AP@50 of the
    object nodes' boxes; scene Chamfer (squared, both directions summed, m^2) and F-Score at 0.1 m between
    surface samples of the composed objects and of the true objects (and ``fscore_fine`` at
-   ``metrics.fine_fscore_m``, 2 cm by default, an addition); BBox IoU (mean axis-aligned IoU of
+   ``metrics.fine_fscore_m``, 2 cm by default, an addition; and the three again as ``*_matched`` on the
+   matched pairs only, ``object_samples`` points per object, which isolates placement from detection); BBox IoU (mean axis-aligned IoU of
    matched pairs over the true objects) and object CD / F-Score (``upstream.scene_metrics.object_metrics``)
    on the final placements. A real capture without ground truth gets the graph, the scene and counts.
 
@@ -288,6 +289,14 @@ def score_scene(truth: SyntheticCapture, nodes: list[EvidenceBundle], placed: li
     else:
         out.update({"cd_m2": float("nan"), "fscore": 0.0, "fscore_fine": 0.0})
         pr_obj, pairs = [], []
+    if pairs:  # placement only: the matched objects against their true objects (detection errors left out)
+        pm = np.concatenate([pr_obj[i] for i, _ in pairs])
+        gm = np.concatenate([gt_obj[j] for _, j in pairs])
+        out["cd_m2_matched"] = scene_reconstruction_metrics(pm, gm)["cd_m2"]
+        out["fscore_matched"] = scene_reconstruction_metrics(pm, gm, m.scene_fscore_m)["fscore"]
+        out["fscore_fine_matched"] = scene_reconstruction_metrics(pm, gm, m.fine_fscore_m)["fscore"]
+    else:
+        out.update({"cd_m2_matched": float("nan"), "fscore_matched": 0.0, "fscore_fine_matched": 0.0})
     out["bbox_iou"] = bbox_iou(pr_obj, gt_obj, pairs)
     out.update(object_metrics(pr_obj, gt_obj, pairs, m.object_fscore))
     return out
@@ -361,7 +370,8 @@ def run_scene(scene: SceneInput, policy: str, config: RunConfig, *, graph: Scene
     return record
 
 
-METRIC_KEYS = ("map", "ap25", "ap50", "cd_m2", "fscore", "fscore_fine", "bbox_iou", "object_cd", "object_fscore")
+METRIC_KEYS = ("map", "ap25", "ap50", "cd_m2", "fscore", "fscore_fine", "cd_m2_matched", "fscore_matched",
+               "fscore_fine_matched", "bbox_iou", "object_cd", "object_fscore")
 
 
 def summarize(records: list[dict]) -> dict:

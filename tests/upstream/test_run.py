@@ -175,6 +175,7 @@ def test_expert_places_assets_better_than_noop_on_the_same_parse(tiny):
         assert e[k] == n[k]  # detection scores the parse, not the placement
     assert e["map"] > 0.5 and expert["n_objects"] >= 2
     assert e["bbox_iou"] > n["bbox_iou"] + 0.05
+    assert e["cd_m2_matched"] < n["cd_m2_matched"] and e["fscore_fine_matched"] > n["fscore_fine_matched"]
     matched = [o for o in expert["objects"] if o["true_object"] is not None]
     assert matched and all(o["iou_final"] > 0.9 and o["iou_final"] > o["iou_initial"] for o in matched)
     assert all(o["turns"] == 1 and o["iou_final"] == o["iou_initial"] for o in noop["objects"] if o["true_object"])
@@ -204,7 +205,8 @@ def test_cli_writes_graph_scene_and_results(tmp_path, capsys):
     res = json.loads((tmp_path / "results.json").read_text())
     rec = res["scenes"][0]
     assert res["policy"] == "expert" and res["summary"]["scenes"] == 1
-    assert set(rec["metrics"]) >= {"map", "ap25", "ap50", "cd_m2", "fscore", "bbox_iou", "object_cd", "object_fscore"}
+    assert set(rec["metrics"]) >= {"map", "ap25", "ap50", "cd_m2", "fscore", "fscore_fine", "cd_m2_matched",
+                                   "fscore_matched", "bbox_iou", "object_cd", "object_fscore"}
     scene_dir = tmp_path / rec["capture"]
     assert (scene_dir / "scene_graph.json").is_file() and (scene_dir / "scene_graph.npz").is_file()
     composed, meta = read_gltf_graph(scene_dir / "scene_expert.glb")
