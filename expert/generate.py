@@ -132,6 +132,7 @@ def rollout_conversation(env, cfg: DataConfig, i: int, timings: dict | None = No
     task = _task_for(env, cfg, i)
     seed = _conv_seed(cfg, i)
     t1 = time.perf_counter()
+    r0 = env.unwrapped.render_seconds
     obs, info = env.reset(seed=seed, options={"task": task})
     icfg = InjectionConfig(prob=cfg.inject_prob if cfg.inject else 0.0, max_per_trajectory=cfg.inject_max if cfg.inject else 0)
     policy = InjectingExpert(seed=seed, config=icfg)
@@ -176,7 +177,9 @@ def rollout_conversation(env, cfg: DataConfig, i: int, timings: dict | None = No
     t3 = time.perf_counter()
     if timings is not None:
         timings["task"] = timings.get("task", 0.0) + (t1 - t0)
-        timings["rollout"] = timings.get("rollout", 0.0) + (t2 - t1)
+        render = env.unwrapped.render_seconds - r0
+        timings["render"] = timings.get("render", 0.0) + render
+        timings["rollout (expert, metrics, parse)"] = timings.get("rollout (expert, metrics, parse)", 0.0) + (t2 - t1 - render)
         timings["convert"] = timings.get("convert", 0.0) + (t3 - t2)
     return rows
 
@@ -216,14 +219,17 @@ def _features():
     )
 
 
-def _write_shard(rows: list[dict], path: Path, fmt: str) -> None:
+def _write_shard(rows: list[dict], path: Path, fmt: str, timings: dict | None = None) -> None:
     import datasets as D
 
     cols = {k: [] for k in _features()}
+    t_enc = 0.0
     for r in rows:
         for k in cols:
             if k == "images":
+                t = time.perf_counter()
                 cols[k].append([{"bytes": _encode(np.asarray(im), fmt), "path": None} for im in r["images"]])
+                t_enc += time.perf_counter() - t
             elif k == "messages":
                 cols[k].append([{"role": m["role"], "content": [{"type": p["type"], "text": p.get("text")} for p in m["content"]], "train": m.get("train")} for m in r["messages"]])
             else:
@@ -232,6 +238,8 @@ def _write_shard(rows: list[dict], path: Path, fmt: str) -> None:
     tmp = path.with_suffix(".parquet.tmp")
     ds.to_parquet(str(tmp))
     os.replace(tmp, path)  # atomic: a shard file exists only when complete
+    if timings is not None:
+        timings["encode images"] = timings.get("encode images", 0.0) + t_enc
 
 
 _WORKER_ENV = None
@@ -252,8 +260,8 @@ def _work_shard(args) -> tuple[int, int, dict]:
     for i in range(lo, hi):
         rows.extend(rollout_conversation(_WORKER_ENV, cfg, i, timings))
     t = time.perf_counter()
-    _write_shard(rows, Path(out) / "data" / f"shard-{shard:05d}.parquet", cfg.image_format)
-    timings["write"] = time.perf_counter() - t
+    _write_shard(rows, Path(out) / "data" / f"shard-{shard:05d}.parquet", cfg.image_format, timings)
+    timings["write parquet"] = time.perf_counter() - t - timings.get("encode images", 0.0)
     return shard, hi - lo, timings
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import string
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -157,6 +158,8 @@ class GizmoPlacementEnv(gym.Env):
         self._ep: _Episode | None = None
         self._last_obs: dict | None = None
         self._last_captions: list[str] = []
+        #: Seconds spent in the renderer since construction (for throughput breakdowns).
+        self.render_seconds = 0.0
 
     # ------------------------------------------------------------------ task handling
     def _draw_task(self, options: dict | None):
@@ -300,10 +303,12 @@ class GizmoPlacementEnv(gym.Env):
         n_frames = min(len(task.frames), self.num_views + self.aux_views)
         main = list(range(min(self.num_views, n_frames)))
         aux = list(range(len(main), n_frames))
+        t0 = time.perf_counter()
         views = self._renderer.render_views(
             ep.state, mode=ep.mode, main_frames=main, aux_frames=aux if ep.mode == "default" else [],
             ortho_axes=self.ortho_axes,
         )
+        self.render_seconds += time.perf_counter() - t0
         S = self.image_size
         images = np.zeros((self.max_images, S, S, 3), np.uint8)
         valid = np.zeros(self.max_images, np.int8)
