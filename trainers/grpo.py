@@ -214,8 +214,6 @@ class _Rollout:
     turns: int = 0
     valid: bool = True
     stopped: bool = False
-    levels: tuple = (0, 0)
-    image_cache: dict = field(default_factory=dict)
 
 
 def _trainer_class():
@@ -319,7 +317,6 @@ def _trainer_class():
                     r.turns += 1
                     obs, reward, terminated, truncated, info = r.env.step(text)
                     r.valid = r.valid and bool(info["action"]["valid"])
-                    r.levels = (int(info["levels"]["giou"]), int(info["levels"]["rotation"]))
                     if terminated or truncated:
                         r.done, r.completed, r.reward = True, True, float(reward)
                         r.stopped = info["action"]["name"] == "stop" and bool(info["action"]["valid"])
