@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -120,32 +121,37 @@ def main(argv=None) -> dict:
     rng = np.random.default_rng(1)
     times: dict[str, list[float]] = {f"{k} {w}": [] for k in configs for w in ("fast", "baseline")}
     times["permute_axis fast"] = []
+    cpu = {k: [] for k in times}  # process CPU time (all threads, llvmpipe's included): independent of load
+    load0 = os.getloadavg()[0]
+
+    def timed(key, it, fn, *a, **kw):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn(*a, **kw)
+        if it >= 2:
+            times[key].append(time.perf_counter() - t0)
+            cpu[key].append(time.process_time() - c0)
+
     for it in range(args.repeats + 2):
         for name, (main, mode) in configs.items():
             state = perturbed(target, rng)  # a new state per call: no tile of an earlier call can be reused
-            t0 = time.perf_counter()
-            fast.render_views(state, mode=mode, main_frames=main)
-            t1 = time.perf_counter()
-            baseline(state, main)
-            t2 = time.perf_counter()
-            if it >= 2:
-                times[f"{name} fast"].append(t1 - t0)
-                times[f"{name} baseline"].append(t2 - t1)
-        state = perturbed(target, rng)
-        t0 = time.perf_counter()
-        fast.render_views(state, mode="permute_axis", main_frames=[0])
-        if it >= 2:
-            times["permute_axis fast"].append(time.perf_counter() - t0)
+            timed(f"{name} fast", it, fast.render_views, state, mode=mode, main_frames=main)
+            timed(f"{name} baseline", it, baseline, state, main)
+        timed("permute_axis fast", it, fast.render_views, perturbed(target, rng), mode="permute_axis", main_frames=[0])
 
+    load = (load0, os.getloadavg()[0])
     result = {"renderer": renderer_info()["GL_RENDERER"], "repeats": args.repeats, "size": args.size, "points": len(pts),
-              "triangles": int(len(af)), "median_ms": {k: 1000 * float(np.median(v)) for k, v in times.items()}}
-    med = result["median_ms"]
-    print(f"{'observation':<14}{'fast ms':>10}{'baseline ms':>14}{'ratio':>8}{'obs/s fast':>12}")
+              "triangles": int(len(af)), "load_average": load, "cpus": os.cpu_count(),
+              "median_ms": {k: 1000 * float(np.median(v)) for k, v in times.items()},
+              "median_cpu_ms": {k: 1000 * float(np.median(v)) for k, v in cpu.items()}}
+    med, mc = result["median_ms"], result["median_cpu_ms"]
+    print(f"load average {load[0]:.1f} -> {load[1]:.1f} on {os.cpu_count()} CPUs; medians of {args.repeats} interleaved calls")
+    print(f"{'observation':<14}{'fast ms':>10}{'baseline ms':>14}{'ratio':>8}{'obs/s fast':>12}{'fast cpu ms':>13}{'base cpu ms':>13}")
     for name in configs:
         f, b = med[f"{name} fast"], med[f"{name} baseline"]
         result[f"{name} ratio"] = b / f
-        print(f"{name:<14}{f:>10.1f}{b:>14.1f}{b / f:>8.2f}{1000 / f:>12.1f}")
-    print(f"{'permute_axis':<14}{med['permute_axis fast']:>10.1f}{'-':>14}{'-':>8}{1000 / med['permute_axis fast']:>12.1f}")
+        print(f"{name:<14}{f:>10.1f}{b:>14.1f}{b / f:>8.2f}{1000 / f:>12.1f}{mc[f'{name} fast']:>13.1f}{mc[f'{name} baseline']:>13.1f}")
+    pf = med["permute_axis fast"]
+    print(f"{'permute_axis':<14}{pf:>10.1f}{'-':>14}{'-':>8}{1000 / pf:>12.1f}{mc['permute_axis fast']:>13.1f}{'-':>13}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(result, fh, indent=2)

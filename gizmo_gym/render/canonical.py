@@ -90,10 +90,10 @@ class CanonicalView:
         return self.color.shape[0]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _composite_kernel(
     g_color, g_normal, g_height, au, bu, av, bv, s_r, s_d, s_a, dist, light, ambient,
-    cloud_color, cloud_depth, has_cloud, overlay, bg, occ, occ_alpha, tol, cap, out,
+    cloud_color, cloud_depth, has_cloud, overlay, ox, bg, occ, occ_alpha, tol, cap, out,
 ):
     h, w = out.shape[0], out.shape[1]
     rc = g_color.shape[0]
@@ -110,10 +110,10 @@ def _composite_kernel(
         row_ok = 0 <= vc < rc
         oj = h - 1 - j  # GL rows are bottom-up
         for i in range(w):
-            if overlay[oj, i, 3] > 0:
-                out[j, i, 0] = overlay[oj, i, 0]
-                out[j, i, 1] = overlay[oj, i, 1]
-                out[j, i, 2] = overlay[oj, i, 2]
+            if overlay[oj, ox + i, 3] > 0:
+                out[j, i, 0] = overlay[oj, ox + i, 0]
+                out[j, i, 1] = overlay[oj, ox + i, 1]
+                out[j, i, 2] = overlay[oj, ox + i, 2]
                 continue
             cz = cloud_depth[j, i] if has_cloud else np.float32(0.0)
             uc = cols[i] if row_ok else -1
@@ -158,6 +158,7 @@ def composite_view(
     occ_alpha: float,
     occ_tol: float,
     occ_cap: float | None = None,
+    overlay_column: int = 0,
     out: np.ndarray | None = None,
 ) -> np.ndarray:
     """One orthographic view: the resampled asset, the cloud, the occlusion cue and the overlay.
@@ -167,7 +168,8 @@ def composite_view(
         state: the box's :class:`~gizmo_gym.pose.PoseState` (its size and centre are used).
         camera: the view's :class:`~gizmo_gym.render.camera.OrthoCamera`, looking along ``-view.axis``
             of the box (as ``ObservationRenderer.ortho_camera`` builds it).
-        overlay: (H, W, 4) uint8 box / gizmo pixels in GL row order (bottom-up), alpha > 0 where drawn.
+        overlay: (H, >= overlay_column + W, 4) uint8 box / gizmo pixels in GL row order (bottom-up), alpha
+            > 0 where drawn: the view's columns start at ``overlay_column`` (a tile of a wider strip).
         cloud: ``(colour (H, W, 4) uint8, camera z (H, W) float32, 0 = none)`` in image rows, or None.
         light_cam: (3,) unit vector towards the light, camera frame.
         ambient: ambient term of the shading.
@@ -183,6 +185,8 @@ def composite_view(
         (H, W, 3) uint8 image, rows top-down.
     """
     h, w = camera.height, camera.width
+    if overlay.ndim != 3 or overlay.shape[0] != h or overlay.shape[1] < overlay_column + w or overlay.shape[2] != 4:
+        raise RenderError(f"overlay must be (H={h}, >= {overlay_column + w}, 4), got {overlay.shape}")
     if out is None:
         out = np.empty((h, w, 3), np.uint8)
     e, up, right = ortho_frame(view.axis)
@@ -201,7 +205,7 @@ def composite_view(
         cc, cd, has = cloud[0], cloud[1], True
     _composite_kernel(
         view.color, view.normal, view.height, au, bu, av, bv, s_r, s_d, s_a, dist,
-        np.asarray(light_cam, dtype=np.float64), float(ambient), cc, cd, has, overlay,
+        np.asarray(light_cam, dtype=np.float64), float(ambient), cc, cd, has, overlay, int(overlay_column),
         np.asarray(background, dtype=np.uint8), np.asarray(occ_color, dtype=np.float64), float(occ_alpha), float(occ_tol),
         float(occ_tol if occ_cap is None else max(occ_cap, occ_tol)), out,
     )

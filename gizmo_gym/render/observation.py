@@ -563,7 +563,7 @@ class ObservationRenderer:
                 tile = strip[:, i * S : (i + 1) * S]
                 if t.composite:
                     img = composite_view(
-                        canon[t.axis], st, t.camera, np.ascontiguousarray(tile), cloud=cloud,
+                        canon[t.axis], st, t.camera, strip, overlay_column=i * S, cloud=cloud,
                         light_cam=DEFAULT_LIGHT_CAM, ambient=_AMBIENT, background=self._bg_rgba[:3],
                         occ_color=np.asarray(self._options["occ_color"][:3]) * 255.0, occ_alpha=self._options["occ_color"][3],
                         occ_tol=self.occlusion_tolerance(st, t.camera)[0], occ_cap=self.occlusion_tolerance(st, t.camera)[1],

@@ -88,7 +88,7 @@ def crop_indices(points: np.ndarray, world_to_local: np.ndarray, half_extents: n
     return out[:n]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _splat_kernel(points, colors, idx, m, ortho, fx, skew, cx, fy, cy, radius_m, max_px, near, far, out_color, out_depth, flip):
     h, w = out_depth.shape
     for t in range(idx.shape[0]):
