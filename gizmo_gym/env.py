@@ -154,6 +154,7 @@ class GizmoPlacementEnv(gym.Env):
         self.action_space = spaces.Text(max_length=MAX_ACTION_CHARS, min_length=0, charset=TEXT_CHARSET)
 
         self.task = None
+        self._gen_index, self._gen_block = 0, 0
         self._renderer = None
         self._ep: _Episode | None = None
         self._last_obs: dict | None = None
@@ -185,7 +186,7 @@ class GizmoPlacementEnv(gym.Env):
                 raise TaskError("exclude_symmetric=True but every task drawn had a symmetry annotation")
         else:
             for _ in range(1000):
-                task = T.generate_task(self._gen_config, int(self.np_random.integers(2**31 - 1)))
+                task = T.generate_task(self._gen_config, self._next_generated_seed())
                 if not (self.exclude_symmetric and task.symmetry):
                     break
             else:
@@ -195,6 +196,17 @@ class GizmoPlacementEnv(gym.Env):
             x0 = T.initial_pose_for_task(task, self.initializer, rng)
             task = task.with_initial(x0, self.initializer)
         return task
+
+    def _next_generated_seed(self) -> int:
+        """Task seed for the next generated task. Consecutive resets walk through the targets of one scene
+        (``targets_per_scene`` tasks share a scene, which the generator caches), so a reset usually costs
+        a few milliseconds instead of a new scene; the scene block is drawn from ``np_random``."""
+        tps = int(getattr(self._gen_config, "targets_per_scene", 1))
+        if self._gen_index % tps == 0:
+            self._gen_block = int(self.np_random.integers((2**31 - 1) // tps))
+        seed = self._gen_block * tps + self._gen_index % tps
+        self._gen_index += 1
+        return seed
 
     def _set_task(self, task) -> None:
         from gizmo_gym.render import ObservationRenderer
@@ -242,6 +254,8 @@ class GizmoPlacementEnv(gym.Env):
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        if seed is not None:
+            self._gen_index = 0  # a seeded reset starts a fresh scene block: same seed, same tasks
         self._set_task(self._draw_task(options))
         self._ep = _Episode(state=self.task.initial)
         obs = self._observe()
