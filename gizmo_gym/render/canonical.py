@@ -47,15 +47,24 @@ def signed_axis(axis: str) -> str:
     return a
 
 
+def _frame(a: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    e = np.asarray(AXIS_VECTORS[a.lstrip("+")], dtype=np.float64)
+    up = np.asarray(AXIS_VECTORS[ORTHO_UP[a]], dtype=np.float64)
+    out = (e, up, np.cross(up, e))
+    for v in out:
+        v.flags.writeable = False
+    return out
+
+
+_FRAMES = {a: _frame(a) for a in ORTHO_UP}
+
+
 def ortho_frame(axis: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Local-frame unit vectors of view ``axis``: ``(toward camera e, image up u, image right u x e)``.
 
-    The same for every pose: the orthographic camera is attached to the box.
+    The same for every pose: the orthographic camera is attached to the box. Read-only arrays.
     """
-    a = signed_axis(axis)
-    e = np.asarray(AXIS_VECTORS[a.lstrip("+")], dtype=np.float64)
-    up = np.asarray(AXIS_VECTORS[ORTHO_UP[a]], dtype=np.float64)
-    return e, up, np.cross(up, e)
+    return _FRAMES[signed_axis(axis)]
 
 
 def canonical_resolution(image_size: int, ortho_margin: float, half_width: float) -> int:

@@ -9,6 +9,7 @@ Captions and axis labels are drawn with Pillow after readback.
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 
@@ -80,40 +81,54 @@ def gizmo_overlay(state: PoseState, camera, length_m: float, half_width: float =
     """
     centre = np.asarray(state.center, dtype=np.float64)
     tips = centre[None, :] + (state.rotation * length_m).T  # row i = centre + length * R e_i
-    cam_c = camera.world_to_camera(centre[None])[0]
-    cam_t = camera.world_to_camera(tips)
-    order = np.argsort(-cam_t[:, 2])  # farthest tip first, nearest axis on top
-    verts, cols, labels = [], [], []
-    for i in order:
-        a, b, keep = _clip_segments(cam_c[None], cam_t[i][None], camera.near)
-        if not keep[0]:
+    cam = camera.world_to_camera(np.vstack([centre[None], tips]))
+    a_all, b_all, keep = _clip_segments(np.repeat(cam[:1], 3, axis=0), cam[1:], camera.near)
+    px0 = camera.camera_to_pixels(a_all).tolist()
+    px1 = camera.camera_to_pixels(b_all).tolist()
+    order = np.argsort(-cam[1:, 2])  # farthest tip first, nearest axis on top
+    verts: list = []  # (x, y) pairs, six per quad, three per triangle, in drawing order
+    cols: list = []
+    labels = []
+    for i in order.tolist():
+        if not keep[i]:
             continue
-        p0 = camera.camera_to_pixels(a)[0]
-        p1 = camera.camera_to_pixels(b)[0]
-        d = p1 - p0
-        length = float(np.linalg.norm(d))
+        (x0, y0), (x1, y1) = px0[i], px1[i]
+        dx, dy = x1 - x0, y1 - y0
+        length = math.hypot(dx, dy)
         color = AXIS_COLORS[i]
         if length < 6.0:  # pointing at / away from the viewer: a marker at the tip
             for hw, c in ((4.5, OUTLINE_COLOR), (3.0, color)):  # a square of half side hw
-                v, cc = _quads(p1[None], p1[None], hw, c)
-                verts.append(v)
-                cols.append(cc)
-            labels.append(("xyz"[i], (p1[0] + 6.0, p1[1] - 14.0), color))
+                _quad(verts, x1, y1, x1, y1, hw)
+                cols.extend([c] * 6)
+            labels.append(("xyz"[i], (x1 + 6.0, y1 - 14.0), color))
             continue
-        u = d / length
-        nrm = np.array([-u[1], u[0]])
+        ux, uy = dx / length, dy / length
+        nx, ny = -uy, ux
         head = min(head_px, 0.45 * length)
-        base = p1 - u * head
-        tri = np.array([p1 + u * 1.0, base + nrm * head * 0.55, base - nrm * head * 0.55])
-        tri_out = np.array([p1 + u * 2.5, base - u * 1.2 + nrm * (head * 0.55 + 1.6), base - u * 1.2 - nrm * (head * 0.55 + 1.6)])
+        bx, by = x1 - ux * head, y1 - uy * head
+        w_in, w_out = head * 0.55, head * 0.55 + 1.6
+        tri = [(x1 + ux, y1 + uy), (bx + nx * w_in, by + ny * w_in), (bx - nx * w_in, by - ny * w_in)]
+        ox, oy = bx - ux * 1.2, by - uy * 1.2
+        tri_out = [(x1 + ux * 2.5, y1 + uy * 2.5), (ox + nx * w_out, oy + ny * w_out), (ox - nx * w_out, oy - ny * w_out)]
         for hw, c, t in ((half_width + 1.0, OUTLINE_COLOR, tri_out), (half_width, color, tri)):
-            v, cc = _quads(p0[None], base[None], hw, c)
-            verts.extend([v, t])
-            cols.extend([cc, np.broadcast_to(np.asarray(c, np.float32) / 255.0, (3, 3))])
-        labels.append(("xyz"[i], tuple(p1 + u * 10.0 - [4.0, 7.0]), color))
+            _quad(verts, x0, y0, bx, by, hw)
+            verts.extend(t)
+            cols.extend([c] * 9)
+        labels.append(("xyz"[i], (x1 + ux * 10.0 - 4.0, y1 + uy * 10.0 - 7.0), color))
     if not verts:
         return np.zeros((0, 2)), np.zeros((0, 3), np.float32), labels
-    return np.vstack(verts), np.vstack(cols).astype(np.float32), labels
+    return np.array(verts, dtype=np.float64), np.array(cols, dtype=np.float32) / 255.0, labels
+
+
+def _quad(out: list, x0: float, y0: float, x1: float, y1: float, hw: float) -> None:
+    """Append the six vertices of one segment quad (square caps), like :func:`_quads` for a single one."""
+    dx, dy = x1 - x0, y1 - y0
+    n = math.hypot(dx, dy)
+    ux, uy = (dx / n, dy / n) if n > 1e-9 else (1.0, 0.0)
+    ex, ey, nx, ny = ux * hw, uy * hw, -uy * hw, ux * hw
+    a0, a1 = (x0 - ex + nx, y0 - ey + ny), (x0 - ex - nx, y0 - ey - ny)
+    b0, b1 = (x1 + ex + nx, y1 + ey + ny), (x1 + ex - nx, y1 + ey - ny)
+    out.extend([a0, a1, b0, b0, a1, b1])
 
 
 @functools.lru_cache(maxsize=4)
