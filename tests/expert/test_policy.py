@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from expert.inject import PERMUTATION_ERRORS, UPDATE_ERRORS, InjectingExpert, corrupt_update, simulate_expert
 from expert.policy import PRECISION, ExpertPolicy, nearest_symmetric_target
 from gizmo_gym.actions import UpdatePose, apply_action, parse_action
-from gizmo_gym.metrics import add_sb, diameter, rotation_error_deg
+from gizmo_gym.metrics import add_sb, box_giou_3d, diameter, rotation_error_deg
 from gizmo_gym.pose import PoseState, transform_points
 from gizmo_gym.tasks import INITIALIZERS, make_initial_pose
 
@@ -91,13 +91,22 @@ def test_symmetric_target_nearest_to_current_pose():
     rz = lambda d: Rotation.from_euler("z", d, degrees=True).as_matrix()  # noqa: E731
     tgt = PoseState(center=[0, 0, 0], rotation=np.eye(3), size=[0.1, 0.1, 0.3])
     cur = PoseState(center=[0, 0, 0], rotation=rz(130), size=[0.1, 0.1, 0.3])
-    t_cont = nearest_symmetric_target(cur, tgt, {"type": "continuous", "axis": [0, 0, 1]})
-    assert rotation_error_deg(cur.rotation, t_cont.rotation) == pytest.approx(0.0, abs=1e-6)
+    # a continuous axis: only spins that keep the box count (90° steps here: the x and y extents are equal)
+    cont = {"type": "continuous", "axis": [0, 0, 1]}
+    t_cont = nearest_symmetric_target(cur, tgt, cont)
+    assert rotation_error_deg(cur.rotation, t_cont.rotation) == pytest.approx(40.0, abs=1e-6)
+    assert box_giou_3d(t_cont, tgt) == pytest.approx(1.0)
+    flat = PoseState(center=[0, 0, 0], rotation=np.eye(3), size=[0.1, 0.2, 0.3])  # unequal extents: 180° steps
+    t_flat = nearest_symmetric_target(PoseState(center=[0, 0, 0], rotation=rz(130), size=flat.size), flat, cont)
+    assert rotation_error_deg(rz(130), t_flat.rotation) == pytest.approx(50.0, abs=1e-6)
     t_disc = nearest_symmetric_target(cur, tgt, {"type": "discrete", "rotations": [rz(180)]})
     assert rotation_error_deg(cur.rotation, t_disc.rotation) == pytest.approx(50.0, abs=1e-6)
-    # the expert then needs no rotation at all for the continuous case
-    a = parse_action(ExpertPolicy().act(cur, tgt, 10, {"type": "continuous", "axis": [0, 0, 1]}))
-    assert a.name == "stop"
+    # a discrete element that does not keep the box (120° about z) is ignored
+    t_tri = nearest_symmetric_target(cur, tgt, {"type": "discrete", "rotations": [rz(120), rz(240)]})
+    assert np.allclose(t_tri.rotation, np.eye(3))
+    # the expert rotates by the 40° to the nearest box-preserving copy, then stops with a full-GIoU box
+    x, names, _, stopped = run(ExpertPolicy(seed=0), cur, tgt, symmetry=cont)
+    assert stopped and box_giou_3d(x, tgt) > 0.97 and rotation_error_deg(x.rotation, tgt.rotation, cont) < 0.05
 
 
 @pytest.mark.parametrize("kind", UPDATE_ERRORS)
