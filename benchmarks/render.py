@@ -6,15 +6,19 @@ scan order (row by row, as a real capture delivers it), subsampled to 200,000 po
 
 Timed, interleaved call by call (the machine is noisy, so only medians of interleaved runs compare):
     * fast: one ``ObservationRenderer`` for the task (static geometry uploaded once, cloud sorted by
-      Morton code, capture-camera cloud layers cached, CPU splat on llvmpipe, back-face culling for
-      the closed asset), ``render_views`` per call.
+      Morton code, capture-camera cloud layers cached, CPU splat on llvmpipe, orthographic views
+      resampled from per-axis canonical G-buffers, back-face culling for the closed asset),
+      ``render_views`` per call.
     * baseline: the same images through the same GL code with every optimisation off: a new renderer per
-      call (re-upload of the cloud and the asset), unsorted GL_POINTS, no cached layers, no culling.
+      call (re-upload of the cloud and the asset), unsorted GL_POINTS, no cached layers, the asset
+      rasterised in every view, no culling.
 
 Observations: "default" = 1 main pair + orthographic x, y, z at 448 px; "4-view" = 4 main pairs +
 orthographic x, y, z; "permute_axis" (fast only) = 1 main pair + six asset-only views. Every call gets
 a new asset pose (rotation, translation and size all change), so neither the per-state tile cache nor
-anything keyed on the size helps: these are worst-case step costs.
+anything keyed on the size helps: these are worst-case step costs. "switch_obs" (fast only) is the
+step after a ``switch_obs`` action: permute_axis mode for the state just rendered in default mode (the
+main pair comes from the per-state cache).
 
 Run: ``python benchmarks/render.py [--repeats 15] [--json out.json]``.
 """
@@ -121,6 +125,7 @@ def main(argv=None) -> dict:
     rng = np.random.default_rng(1)
     times: dict[str, list[float]] = {f"{k} {w}": [] for k in configs for w in ("fast", "baseline")}
     times["permute_axis fast"] = []
+    times["switch_obs fast"] = []  # permute_axis right after a default observation of the same state
     cpu = {k: [] for k in times}  # process CPU time (all threads, llvmpipe's included): independent of load
     load0 = os.getloadavg()[0]
 
@@ -137,6 +142,9 @@ def main(argv=None) -> dict:
             timed(f"{name} fast", it, fast.render_views, state, mode=mode, main_frames=main)
             timed(f"{name} baseline", it, baseline, state, main)
         timed("permute_axis fast", it, fast.render_views, perturbed(target, rng), mode="permute_axis", main_frames=[0])
+        state = perturbed(target, rng)
+        fast.render_views(state, main_frames=[0])
+        timed("switch_obs fast", it, fast.render_views, state, mode="permute_axis", main_frames=[0])
 
     load = (load0, os.getloadavg()[0])
     result = {"renderer": renderer_info()["GL_RENDERER"], "repeats": args.repeats, "size": args.size, "points": len(pts),
@@ -150,8 +158,9 @@ def main(argv=None) -> dict:
         f, b = med[f"{name} fast"], med[f"{name} baseline"]
         result[f"{name} ratio"] = b / f
         print(f"{name:<14}{f:>10.1f}{b:>14.1f}{b / f:>8.2f}{1000 / f:>12.1f}{mc[f'{name} fast']:>13.1f}{mc[f'{name} baseline']:>13.1f}")
-    pf = med["permute_axis fast"]
-    print(f"{'permute_axis':<14}{pf:>10.1f}{'-':>14}{'-':>8}{1000 / pf:>12.1f}{mc['permute_axis fast']:>13.1f}{'-':>13}")
+    for name in ("permute_axis", "switch_obs"):
+        pf = med[f"{name} fast"]
+        print(f"{name:<14}{pf:>10.1f}{'-':>14}{'-':>8}{1000 / pf:>12.1f}{mc[f'{name} fast']:>13.1f}{'-':>13}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(result, fh, indent=2)
