@@ -17,14 +17,13 @@ from typing import Any, Sequence
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from scipy.spatial import cKDTree
 
-from gizmo_gym import metrics as M
 from gizmo_gym.actions import MAX_ACTION_CHARS, Action, ActionError, Stop, SwitchObs, action_to_dict, apply_action, parse_action
 from gizmo_gym.conversation import instruction_text
 from gizmo_gym.errors import PoseError, TaskError
-from gizmo_gym.pose import PoseState, transform_points
+from gizmo_gym.pose import PoseState
 from gizmo_gym.rewards import giou_level, quantized_reward, rotation_level
+from gizmo_gym.scoring import TaskScorer
 
 __all__ = ["GizmoPlacementEnv", "TEXT_CHARSET", "MAX_PROMPT_CHARS"]
 
@@ -156,6 +155,7 @@ class GizmoPlacementEnv(gym.Env):
         self.task = None
         self._gen_index, self._gen_block = 0, 0
         self._renderer = None
+        self._scorer: TaskScorer | None = None
         self._ep: _Episode | None = None
         self._last_obs: dict | None = None
         self._last_captions: list[str] = []
@@ -210,11 +210,11 @@ class GizmoPlacementEnv(gym.Env):
 
     def _set_task(self, task) -> None:
         from gizmo_gym.render import ObservationRenderer
-        from gizmo_gym.tasks.meshes import sample_surface
 
-        same_scene = self.task is not None and self._renderer is not None and self.task.task_id == task.task_id
+        same_task = self.task is not None and self._renderer is not None and self.task.task_id == task.task_id
+        same_target = same_task and self._scorer is not None and self._scorer.task.target is task.target
         self.task = task
-        if not same_scene:
+        if not same_task:
             if self._renderer is not None:
                 self._renderer.release()
             frames = [(f.rgb, f.K, f.cam_to_world) for f in task.frames[: self.num_views + self.aux_views]]
@@ -222,34 +222,14 @@ class GizmoPlacementEnv(gym.Env):
                 task.scene_points, task.scene_colors, task.asset_vertices, task.asset_faces, task.asset_colors,
                 frames, image_size=self.image_size,
             )
-            rng = np.random.default_rng(_stable_seed(task.task_id))
-            self._asset_samples = sample_surface(task.asset_vertices, task.asset_faces, self.asset_points, rng)
-            self._true_pts = np.asarray(task.object_points, dtype=np.float64)
-            self._true_tree = cKDTree(self._true_pts)
-        self._target_pts = transform_points(task.target, self._asset_samples)
-        self._target_tree = cKDTree(self._target_pts)
-        self._target_diameter = M.diameter(self._target_pts)
+        if not same_target:
+            self._scorer = TaskScorer(task, self.asset_points)
 
     # ------------------------------------------------------------------ metrics
     def evaluate(self, state: PoseState | None = None) -> dict:
-        """Every continuous metric of ``state`` (default: the current one) against the hidden target."""
-        st = self._ep.state if state is None else state
-        tgt = self.task.target
-        iou, giou = M.box_overlap_3d(st, tgt)
-        pts = transform_points(st, self._asset_samples)
-        tree = cKDTree(pts)
-        add = M.add_sb(pts, self._target_pts, tree_pred=tree, tree_gt=self._target_tree)
-        return {
-            "rotation_error_deg": float(M.rotation_error_deg(st.rotation, tgt.rotation, self.task.symmetry)),
-            "translation_error_rel": M.translation_error_rel(st.center, tgt.center, tgt.size),
-            "log_scale_error": M.log_scale_error(st.size, tgt.size),
-            "iou_3d": iou,
-            "giou_3d": giou,
-            "add_sb_m": add,
-            "add_sb_rel": add / self._target_diameter,
-            # against the TRUE object's surface (non-zero at x* when the asset is mismatched)
-            "add_sb_true_m": M.add_sb(pts, self._true_pts, tree_pred=tree, tree_gt=self._true_tree),
-        }
+        """Every continuous metric of ``state`` (default: the current one) against the hidden target
+        (``gizmo_gym.scoring.TaskScorer``)."""
+        return self._scorer.evaluate(self._ep.state if state is None else state)
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -371,9 +351,4 @@ def _ascii(s: str) -> str:
     out = s.encode("ascii", "backslashreplace").decode("ascii")
     return "".join(ch if ch in TEXT_CHARSET else repr(ch)[1:-1] for ch in out)
 
-
-def _stable_seed(text: str) -> int:
-    import zlib
-
-    return zlib.crc32(text.encode()) & 0xFFFFFFFF
 
