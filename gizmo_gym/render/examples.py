@@ -4,6 +4,10 @@ Renders every view mode from two real tasks built by :mod:`gizmo_gym.tasks` — 
 default generation config, and the first task of the real YCB-Video frames in ``../shared/realdata/ycbv``
 (skipped with a message when that folder is absent) — at the task's initial pose and at its target pose.
 Each PNG is one observation: its images side by side (two rows for the ``permute_axis`` mode).
+
+``python -m gizmo_gym.render.examples --cue-stats`` instead prints, for synthetic tasks 0-2 and the first
+YCB-Video task, the share of asset pixels that show the occlusion cue at the TARGET pose, with the
+default tolerance and with the former fixed 1 cm (the table in ``docs/observation.md``).
 """
 
 from __future__ import annotations
@@ -15,7 +19,10 @@ import numpy as np
 
 from gizmo_gym.render.observation import ObservationRenderer
 
-__all__ = ["renderer_for_task", "save_observation", "main"]
+__all__ = ["renderer_for_task", "save_observation", "cue_statistics", "main"]
+
+#: The occlusion rule before the object-scaled tolerance: a fixed 1 cm along the view ray.
+OLD_CUE_RULE = dict(occlusion_tolerance=0.01, occlusion_rel_tolerance=0.0, occlusion_spacing_tolerance=0.0, occlusion_slope_cap=0.0)
 
 
 def renderer_for_task(task, image_size: int = 448, **kw) -> ObservationRenderer:
@@ -56,13 +63,51 @@ def render_task_examples(task, name: str, out: Path, image_size: int) -> list[Pa
     return written
 
 
+def cue_statistics(task, image_size: int = 448, **renderer_kw) -> list[tuple[str, int, int]]:
+    """``(view caption, cue pixels, asset pixels)`` of the default observation at the task's target pose.
+
+    Cue pixels are found exactly by rendering the cue opaque in a colour nothing else uses; asset pixels
+    by rendering the same views with no cloud.
+    """
+    mark = (255, 0, 255)
+    frames = [(f.rgb, f.K, f.cam_to_world) for f in task.frames[:1]]
+    mesh = (task.asset_vertices, task.asset_faces, task.asset_colors, frames, image_size)
+    r = ObservationRenderer(task.scene_points, task.scene_colors, *mesh, occlusion_color=mark, occlusion_alpha=1.0, **renderer_kw)
+    bare = ObservationRenderer(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), *mesh, background=(1, 2, 3))
+    out = []
+    for (cap, img), (_, ref) in zip(r.render_views(task.target)[1:], bare.render_views(task.target)[1:]):
+        asset = ~(ref == (1, 2, 3)).all(-1)
+        out.append((cap.split(" |")[0], int((img == mark).all(-1).sum()), int(asset.sum())))
+    r.release()
+    bare.release()
+    return out
+
+
+def _print_cue_stats(tasks) -> None:
+    for name, task in tasks:
+        for rule, kw in (("old 1 cm", OLD_CUE_RULE), ("default", {})):
+            stats = cue_statistics(task, **kw)
+            print(f"{name:40s} {rule:9s} " + "  ".join(f"{c}: {100.0 * g / max(a, 1):.1f}%" for c, g, a in stats))
+
+
 def main(argv=None) -> list[Path]:
     ap = argparse.ArgumentParser(description="Write example observation PNGs for docs/observation.md")
     ap.add_argument("--out", default="docs/img/observation", help="output folder")
     ap.add_argument("--size", type=int, default=448, help="image side (px)")
+    ap.add_argument("--cue-stats", action="store_true", help="print occlusion-cue shares at the target pose instead")
     args = ap.parse_args(argv)
     out = Path(args.out)
     from gizmo_gym.tasks import default_config, generate_task, load_ycbv_tasks
+
+    if args.cue_stats:
+        tasks = [(f"synthetic {i} ({generate_task(default_config(), i).category})", generate_task(default_config(), i)) for i in range(3)]
+        try:
+            y = load_ycbv_tasks()[0]
+            tasks.append((y.task_id, y))
+        except Exception as exc:  # the real data lives outside the repository
+            print(f"skipping YCB-Video: {exc}")
+        _print_cue_stats(tasks)
+        return []
 
     written = render_task_examples(generate_task(default_config(), 0), "synthetic", out, args.size)
     try:
