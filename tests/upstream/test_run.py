@@ -19,7 +19,7 @@ from upstream.generate import PointCompletionGenerator
 from upstream.parse import GroundTruthObject, OracleDetector, ParseConfig, parse_capture
 from upstream.run import (NOOP_ACTION, SceneInput, build_tasks, load_scenes, main, make_detector, real_up, run_episode,
                           run_scene)
-from upstream.synthetic import SyntheticCaptureConfig, speed_profile_times
+from upstream.synthetic import speed_profile_times
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = sorted((ROOT / "configs" / "upstream").glob("*.yaml"))
