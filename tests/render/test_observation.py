@@ -162,10 +162,11 @@ def _asset_pixels(img):
     return m & ~over, _dilate(_dilate(over))
 
 
-def test_orthographic_silhouettes_of_an_l_shape():
+@pytest.mark.parametrize("splat", ["cpu", "gl"])  # cpu: canonical G-buffer composite; gl: asset drawn by GL
+def test_orthographic_silhouettes_of_an_l_shape(splat):
     pts, cols = far_points()
     v, f = l_shape()
-    r = make_renderer(pts, cols, v, f)
+    r = make_renderer(pts, cols, v, f, cloud_splat=splat)
     state = PoseState(center=[0.0, 0.2, 1.1], rotation=euler_zxy_matrix(30.0, -20.0, 40.0), size=[0.4, 0.3, 0.5])
     views = r.render_views(state, mode="permute_axis", main_frames=[0])
     assert [c.split(" |")[0] for c, _ in views[2:]] == ["asset +x", "asset -x", "asset +y", "asset -y", "asset +z", "asset -z"]
@@ -349,3 +350,24 @@ def test_occlusion_tolerance_scales_with_the_object():
         assert r.occlusion_tolerance(big, r.ortho_camera(big, axis))[0] == pytest.approx(0.1 * big.size[i])
     tiny = PoseState(STATE.center, np.eye(3), [0.01, 0.01, 0.01])
     assert r.occlusion_tolerance(tiny, r.main_camera(0))[0] == pytest.approx(0.002)  # the floor
+
+
+def test_canonical_composite_matches_direct_gl_render():
+    """Orthographic asset views resampled from the G-buffers equal GL's own render up to the silhouette rim."""
+    pts, cols = far_points()
+    v, f = _ellipsoid(3)
+    vcol = (np.clip(v + 0.5, 0, 1) * 200 + 30).astype(np.uint8)  # vertex colours: the colour G-buffer path
+    state = PoseState(center=[0.0, 0.1, 1.0], rotation=euler_zxy_matrix(35.0, -20.0, 10.0), size=[0.5, 0.2, 0.35])
+    frame = (np.full((240, 320, 3), 90, np.uint8), K, capture_pose())
+    views = {}
+    for splat in ("cpu", "gl"):
+        r = ObservationRenderer(pts, cols, v, f, vcol, [frame], image_size=S, point_radius=0.006, background=BG, cloud_splat=splat)
+        views[splat] = r.render_views(state, mode="permute_axis", main_frames=[0])[2:]
+    for (cap, a), (_, b) in zip(views["cpu"], views["gl"]):
+        diff = np.abs(a.astype(int) - b.astype(int)).max(-1)
+        rim = _dilate(color_mask(a, BG)) & _dilate(~color_mask(a, BG))
+        # the silhouettes agree up to the one-pixel rim
+        assert not (color_mask(a, BG) != color_mask(b, BG))[~rim].any(), cap
+        # the shading agrees: only pixels next to an internal facet edge (shifted by < 1/2 px) differ
+        n_asset = (~color_mask(b, BG)).sum()
+        assert diff[~rim].mean() < 0.5 and (diff[~rim] > 3).sum() <= 0.03 * n_asset, (cap, diff[~rim].mean(), (diff[~rim] > 3).sum())
