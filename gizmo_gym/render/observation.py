@@ -12,8 +12,9 @@ Images (every one exactly ``image_size x image_size`` uint8 RGB, caption drawn i
       scaled exactly like the letterboxed input, so both images of a pair align pixel for pixel):
       point-cloud splats, the asset at the current pose (flat Lambert shading, vertex colours when
       present), the yellow 3D box wireframe, the gizmo (red / green / blue = local x / y / z, arrows with
-      letters, drawn over everything) and the occlusion cue (asset pixels that lie behind the cloud from
-      that camera show the cloud under a semi-transparent green layer).
+      letters, drawn over everything) and the occlusion cue (asset pixels that lie clearly behind the
+      cloud from that camera, by more than :meth:`ObservationRenderer.occlusion_tolerance`, show the
+      cloud under a semi-transparent green layer).
     * ``"ortho +x"`` etc. — orthographic overlay looking at the box from its ``+x`` side (the camera sits
       on the local +x axis and looks along -x), framed on the two visible box extents with a margin;
       the cloud is cropped to the box grown by ``crop_margin * max(size)`` on every side.
