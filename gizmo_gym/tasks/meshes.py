@@ -33,6 +33,8 @@ __all__ = [
     "vertex_normals",
     "detect_symmetry",
     "ycb_symmetry",
+    "ycb_frame",
+    "aligned_frame",
     "procedural_colors",
     "box_mesh",
     "grid_plane",
@@ -131,19 +133,52 @@ def category_members(category: str) -> list[str]:
     return [n for n in ycb_names() if ycb_category(n) == category]
 
 
-def canonicalize(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Shift and scale ``vertices`` so that their axis-aligned box is centred at 0 with unit extents.
+def canonicalize(vertices: np.ndarray, rotation: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Express ``vertices`` in a canonical frame: axes ``rotation`` (columns, in the model frame; default
+    the model's own axes), origin at the centre of the box along those axes, unit extents.
 
     Returns:
-        ``(canonical_vertices, bbox_center, extents)``; ``vertices = canonical * extents + bbox_center``.
+        ``(canonical_vertices, box_center, extents)`` with
+        ``vertices = box_center + rotation @ (canonical * extents)`` (``box_center`` in the model frame).
     """
     v = np.asarray(vertices, dtype=np.float64)
-    lo, hi = v.min(0), v.max(0)
+    r = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
+    local = v @ r  # coordinates along the frame's axes
+    lo, hi = local.min(0), local.max(0)
     ext = hi - lo
     if (ext <= 1e-9).any():
         raise TaskError(f"asset_vertices: degenerate mesh with extents {ext.tolist()}")
-    c = 0.5 * (lo + hi)
-    return (v - c) / ext, c, ext
+    c_local = 0.5 * (lo + hi)
+    return (local - c_local) / ext, r @ c_local, ext
+
+
+def aligned_frame(vertices: np.ndarray, min_gain: float = 0.03) -> np.ndarray:
+    """Axes (columns, model frame) of the object's tight box: the minimum-volume oriented box, its axes
+    relabelled to the signed permutation nearest to the model's own axes (so "up" stays up). Returns the
+    identity when the tight box is not at least ``min_gain`` smaller in volume than the model-axis box
+    (rounded objects keep their model frame instead of an arbitrary one)."""
+    import trimesh
+
+    from gizmo_gym.pose import AXIS_PERMUTATIONS, permutation_matrix
+
+    v = np.asarray(vertices, dtype=np.float64)
+    to_obb, ext = trimesh.bounds.oriented_bounds(v)
+    aabb = v.max(0) - v.min(0)
+    if np.prod(ext) > (1.0 - min_gain) * np.prod(aabb):
+        return np.eye(3)
+    r = np.asarray(to_obb, dtype=np.float64)[:3, :3].T
+    if np.linalg.det(r) < 0:
+        r[:, 2] = -r[:, 2]
+    best = max((r @ permutation_matrix(x, z) for x, z in AXIS_PERMUTATIONS), key=lambda m: float(np.trace(m)))
+    return best
+
+
+@functools.lru_cache(maxsize=128)
+def ycb_frame(name: str) -> np.ndarray:
+    """The canonical axes of YCB object ``name`` in its model frame (``aligned_frame`` of its mesh)."""
+    r = aligned_frame(load_ycb(name).vertices)
+    r.setflags(write=False)
+    return r
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -183,7 +218,7 @@ def _rot(axis: int, angle: float) -> np.ndarray:
 @functools.lru_cache(maxsize=128)
 def _ycb_symmetry(name: str, tol: float) -> dict | None:
     m = load_ycb(name)
-    return detect_symmetry(m.vertices, m.faces, tol=tol)
+    return detect_symmetry(m.vertices @ ycb_frame(name), m.faces, tol=tol)  # in the canonical axes
 
 
 def detect_symmetry(vertices: np.ndarray, faces: np.ndarray, *, tol: float = 0.004, seed: int = 0) -> dict | None:

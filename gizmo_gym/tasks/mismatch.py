@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from gizmo_gym.errors import TaskError
-from gizmo_gym.tasks.meshes import MeshData, canonicalize, category_members, load_ycb, ycb_category
+from gizmo_gym.tasks.meshes import MeshData, canonicalize, category_members, load_ycb, ycb_category, ycb_frame
 
 __all__ = ["MISMATCHES", "make_asset", "deform_mesh", "cluster_decimate", "complete_from_points"]
 
@@ -147,7 +147,7 @@ def make_asset(kind: str, object_name: str, true_canonical: MeshData, level: flo
         if others:
             other = others[rng.integers(len(others))]
             m = load_ycb(other)
-            nv, nf = m.vertices, m.faces
+            nv, nf = m.vertices @ ycb_frame(other), m.faces  # along the other object's own tight axes
             info["instance"] = other
         else:
             nv, nf = deform_mesh(v, level, rng), f

@@ -29,6 +29,7 @@ from gizmo_gym.tasks.meshes import (
     MeshData,
     box_mesh,
     canonicalize,
+    ycb_frame,
     grid_plane,
     load_ycb,
     procedural_colors,
@@ -208,7 +209,7 @@ def _overlaps(fp: np.ndarray, others: list[np.ndarray], margin: float) -> bool:
 @functools.lru_cache(maxsize=256)
 def _canonical(name: str) -> tuple[MeshData, np.ndarray]:
     m = load_ycb(name)
-    cv, _, ext = canonicalize(m.vertices)
+    cv, _, ext = canonicalize(m.vertices, ycb_frame(name))  # the object's tight box, not the scan's axes
     cv.setflags(write=False)
     return MeshData(cv, m.faces), ext
 
