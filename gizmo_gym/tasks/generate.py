@@ -37,7 +37,7 @@ from gizmo_gym.tasks.scenes import FAMILIES, SceneLayout, build_layout, default_
 
 __all__ = ["TaskGenConfig", "default_config", "generate_task", "generate_scene", "observed_target_points", "GENERATOR_VERSION"]
 
-GENERATOR_VERSION = "gizmo_gym.tasks.generate/1"
+GENERATOR_VERSION = "gizmo_gym.tasks.generate/2"  # 2: canonical frame = tight box
 
 
 @dataclass
