@@ -152,8 +152,17 @@ class TaskGenConfig:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
     def fingerprint(self) -> str:
-        """Hash of every field (the scene cache key and the CLI's resume check)."""
+        """Hash of every field (the CLI's resume check)."""
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+    def scene_fingerprint(self) -> str:
+        """Hash of the fields a scene depends on (the scene cache key): the per-task draws (initializer,
+        mismatch) and the cache size do not change the scene, so configs differing only there share it."""
+        d = {k: v for k, v in self.to_dict().items() if k not in _PER_TASK_FIELDS}
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+_PER_TASK_FIELDS = ("initializer", "initializer_config", "mismatches", "mismatch_level", "scene_cache_size", "object_samples")
 
 
 def _dc_from_dict(cls, d: dict, what: str):
@@ -210,7 +219,7 @@ _CACHE: "OrderedDict[tuple, _Scene]" = OrderedDict()
 
 def generate_scene(config: TaskGenConfig, scene_index: int) -> _Scene:
     """Build (or fetch from the per-process cache) scene ``scene_index`` of ``config``."""
-    key = (config.fingerprint(), scene_index)
+    key = (config.scene_fingerprint(), scene_index)
     if key in _CACHE:
         _CACHE.move_to_end(key)
         return _CACHE[key]
