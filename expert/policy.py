@@ -7,7 +7,7 @@ turn the expert checks the 24 axis permutations; when one removes a large and un
 rotation residual it emits ``switch_obs`` and then that ``permute_axis``. Each ``update_pose`` fully
 cancels the error on a sampled subset of the active dimensions, so trajectory lengths vary. For a
 symmetric object it aims at the symmetry-equivalent target nearest to the current pose among those
-with the same 3D box (the reward scores the box too, see ``box_preserving_symmetries``).
+with the same 3D box (the reward scores the box too, see ``gizmo_gym.metrics.box_symmetries``).
 
 Every number comes from ``gizmo_gym.pose.solve_update_pose`` (the exact inverse of Eq. 5) and every
 text from ``gizmo_gym.actions.format_action``: no second copy of the pose math or the grammar.
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gizmo_gym.actions import PermuteAxis, Stop, SwitchObs, UpdatePose, format_action
-from gizmo_gym.metrics import rotation_error_deg
+from gizmo_gym.metrics import box_symmetries, rotation_error_deg
 from gizmo_gym.pose import (
     AXIS_PERMUTATIONS,
     ROTATE_BOUND_DEG,
@@ -33,7 +33,7 @@ from gizmo_gym.pose import (
     solve_update_pose,
 )
 
-__all__ = ["ExpertConfig", "ExpertPolicy", "box_preserving_symmetries", "nearest_symmetric_target", "residuals", "PRECISION"]
+__all__ = ["ExpertConfig", "ExpertPolicy", "nearest_symmetric_target", "residuals", "PRECISION"]
 
 #: Half a unit of the last printed decimal: a residual below this formats as 0.00.
 PRECISION = 0.005
@@ -56,48 +56,11 @@ class ExpertConfig:
     joint_prob: float = 0.3
 
 
-def _rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
-    a = axis / np.linalg.norm(axis)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
-
-
-def box_preserving_symmetries(symmetry: dict | None, size: np.ndarray, rtol: float = 0.01) -> list[np.ndarray]:
-    """The elements of ``symmetry`` (local frame) that also map the object's 3D box onto itself.
-
-    The reward scores the box (GIoU) as well as the rotation, so a symmetry-equivalent pose only counts
-    when its box is the target's box: a signed axis permutation that swaps only (nearly) equal extents.
-    A continuous axis contributes its spins by 180° (and by 90° when the two extents across it are equal).
-    The identity is always included.
-    """
-    out = [np.eye(3)]
-    if not symmetry:
-        return out
-    s = np.asarray(size, float)
-
-    def keeps_box(r: np.ndarray) -> bool:
-        a = np.abs(np.round(r))
-        if not np.allclose(np.abs(r), a, atol=1e-6) or not np.allclose(a.sum(0), 1) or not np.allclose(a.sum(1), 1):
-            return False
-        return bool(np.allclose(a @ s, s, rtol=rtol))
-
-    cands = [np.asarray(r, float) for r in symmetry.get("rotations", [])]
-    if symmetry.get("type") == "continuous":
-        axis = np.asarray(symmetry["axis"], float)
-        axis = axis / np.linalg.norm(axis)
-        spins = [_rotation_about(axis, np.deg2rad(d)) for d in (90.0, 180.0, 270.0)]
-        cands = spins + [sp @ c for sp in [np.eye(3)] + spins for c in cands] + cands
-    for c in cands:
-        if keeps_box(c) and not any(np.allclose(c, o, atol=1e-6) for o in out):
-            out.append(np.round(c))
-    return out
-
-
 def nearest_symmetric_target(state: PoseState, target: PoseState, symmetry: dict | None) -> PoseState:
     """The target's symmetry-equivalent pose with the same box whose rotation is nearest to ``state``'s."""
     if not symmetry:
         return target
-    best = min((target.rotation @ s for s in box_preserving_symmetries(symmetry, target.size)),
+    best = min((target.rotation @ s for s in box_symmetries(symmetry, target.size)),
                key=lambda r: rotation_error_deg(state.rotation, r))
     return PoseState(center=target.center, rotation=best, size=target.size)
 
@@ -150,7 +113,7 @@ class ExpertPolicy:
 
         Errors are measured to the nearest box-preserving symmetric copy of the target."""
         cfg = self.config
-        goals = [target.rotation @ s for s in box_preserving_symmetries(symmetry, target.size)]
+        goals = [target.rotation @ s for s in box_symmetries(symmetry, target.size)]
 
         def err(r: np.ndarray) -> float:
             return min(rotation_error_deg(r, g) for g in goals)

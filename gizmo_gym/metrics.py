@@ -23,7 +23,7 @@ from typing import Iterable, Sequence
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from gizmo_gym.pose import as_pose, box_corners
+from gizmo_gym.pose import as_pose, axis_angle_matrix, box_corners
 
 __all__ = [
     "box_iou_3d",
@@ -34,6 +34,7 @@ __all__ = [
     "add_sb_success",
     "diameter",
     "rotation_error_deg",
+    "box_symmetries",
     "translation_error_rel",
     "log_scale_error",
     "chamfer_squared",
@@ -217,6 +218,37 @@ def _angle_of(m: np.ndarray) -> np.ndarray:
     s = np.linalg.norm(w, axis=-1)
     ang = np.arctan2(s, tr - 1.0)
     return np.degrees(ang)
+
+
+def box_symmetries(symmetry: dict | None, size: np.ndarray, rtol: float = 0.01) -> list[np.ndarray]:
+    """The elements of ``symmetry`` (local frame) that also map the object's 3D box onto itself.
+
+    The reward scores the box (GIoU) as well as the rotation, so a symmetry-equivalent pose only counts
+    when its box is the target's box: a signed axis permutation that swaps only (nearly) equal extents.
+    A continuous axis contributes its spins by 180° (and by 90° when the two extents across it are equal).
+    The identity is always included.
+    """
+    out = [np.eye(3)]
+    if not symmetry:
+        return out
+    s = np.asarray(size, float)
+
+    def keeps_box(r: np.ndarray) -> bool:
+        a = np.abs(np.round(r))
+        if not np.allclose(np.abs(r), a, atol=1e-6) or not np.allclose(a.sum(0), 1) or not np.allclose(a.sum(1), 1):
+            return False
+        return bool(np.allclose(a @ s, s, rtol=rtol))
+
+    cands = [np.asarray(r, float) for r in symmetry.get("rotations", [])]
+    if symmetry.get("type") == "continuous":
+        axis = np.asarray(symmetry["axis"], float)
+        axis = axis / np.linalg.norm(axis)
+        spins = [axis_angle_matrix(axis, np.deg2rad(d)) for d in (90.0, 180.0, 270.0)]
+        cands = spins + [sp @ c for sp in [np.eye(3)] + spins for c in cands] + cands
+    for c in cands:
+        if keeps_box(c) and not any(np.allclose(c, o, atol=1e-6) for o in out):
+            out.append(np.round(c))
+    return out
 
 
 def rotation_error_deg(rot_pred, rot_gt, symmetry: dict | None = None) -> float | np.ndarray:

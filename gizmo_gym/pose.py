@@ -27,6 +27,7 @@ __all__ = [
     "AXIS_PERMUTATIONS",
     "AXIS_VECTORS",
     "euler_zxy_matrix",
+    "axis_angle_matrix",
     "orthonormalize",
     "box_corners",
     "BOX_EDGES",
@@ -147,6 +148,14 @@ def euler_zxy_matrix(z_deg: float, x_deg: float, y_deg: float) -> np.ndarray:
     rx = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
     ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
     return rz @ rx @ ry
+
+
+def axis_angle_matrix(axis, angle_rad: float) -> np.ndarray:
+    """Rodrigues' rotation about ``axis`` (normalised here) by ``angle_rad`` radians."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + np.sin(angle_rad) * k + (1.0 - np.cos(angle_rad)) * (k @ k)
 
 
 def orthonormalize(r: np.ndarray) -> np.ndarray:

@@ -34,7 +34,8 @@ class TaskScorer:
 
     Metrics (units): ``rotation_error_deg`` (symmetry-aware geodesic angle), ``translation_error_rel``
     (centre distance / target box diagonal), ``log_scale_error`` (worst-axis ``|log(s/s*)|``), ``iou_3d``,
-    ``giou_3d`` (oriented boxes, exact), ``add_sb_m`` (asset at the pose vs the same asset at the target, m),
+    ``giou_3d`` (oriented boxes, exact), ``add_sb_m`` (asset at the pose vs the same asset at the target,
+    or at its nearest symmetric copy with the same box for a symmetric object, m),
     ``add_sb_rel`` (that over the target asset's diameter), ``add_sb_true_m`` (asset at the pose vs the
     TRUE object's surface samples, m; non-zero at ``x*`` when the asset is mismatched).
     """
@@ -50,6 +51,14 @@ class TaskScorer:
         self.target_points = transform_points(task.target, self.asset_samples)
         self.target_tree = cKDTree(self.target_points)
         self.target_diameter = M.diameter(self.target_points)
+        # Symmetric objects: the target's symmetric copies with the same box are equally correct answers
+        # (the rotation error takes its minimum over the symmetry too); a mismatched asset is not exactly
+        # symmetric itself, so ADD-SB takes its minimum over those copies.
+        tgt = task.target
+        self._copies = [(self.target_points, self.target_tree)]
+        for s in M.box_symmetries(task.symmetry, tgt.size)[1:]:
+            pts = transform_points(PoseState(center=tgt.center, rotation=tgt.rotation @ s, size=tgt.size), self.asset_samples)
+            self._copies.append((pts, cKDTree(pts)))
 
     def evaluate(self, state: PoseState) -> dict[str, float]:
         """Every metric of ``state`` against the target (plain Python floats)."""
@@ -57,7 +66,7 @@ class TaskScorer:
         iou, giou = M.box_overlap_3d(state, tgt)
         pts = transform_points(state, self.asset_samples)
         tree = cKDTree(pts)
-        add = M.add_sb(pts, self.target_points, tree_pred=tree, tree_gt=self.target_tree)
+        add = min(M.add_sb(pts, p, tree_pred=tree, tree_gt=t) for p, t in self._copies)
         return {
             "rotation_error_deg": float(M.rotation_error_deg(state.rotation, tgt.rotation, self.task.symmetry)),
             "translation_error_rel": M.translation_error_rel(state.center, tgt.center, tgt.size),

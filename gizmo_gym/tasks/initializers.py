@@ -26,7 +26,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from gizmo_gym.errors import TaskError
-from gizmo_gym.pose import AXIS_PERMUTATIONS, SIZE_MAX_M, SIZE_MIN_M, PoseState, orthonormalize, permutation_matrix
+from gizmo_gym.pose import AXIS_PERMUTATIONS, SIZE_MAX_M, SIZE_MIN_M, PoseState, axis_angle_matrix, orthonormalize, permutation_matrix  # noqa: F401 (re-exported)
 
 __all__ = ["INITIALIZERS", "InitializerConfig", "make_initial_pose", "random_rotation", "axis_angle_matrix"]
 
@@ -72,14 +72,6 @@ class InitializerConfig:
         if unknown:
             raise TaskError(f"initializer_config: unknown keys {sorted(unknown)}")
         return cls(**d)
-
-
-def axis_angle_matrix(axis: np.ndarray, angle_rad: float) -> np.ndarray:
-    """Rodrigues' rotation about unit ``axis`` by ``angle_rad``."""
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle_rad) * k + (1 - np.cos(angle_rad)) * (k @ k)
 
 
 def _random_axis(rng: np.random.Generator) -> np.ndarray:

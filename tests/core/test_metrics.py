@@ -184,3 +184,17 @@ def test_average_precision_hand_computed():
     assert out["map"] == pytest.approx((5 * ap_low + 5 * ap_high) / 10)
     assert np.isnan(M.average_precision_3d(preds, [1, 1, 1], [])["map"])
     assert M.average_precision_3d([], [], gt)["map"] == 0.0
+
+
+def test_box_symmetries_keep_the_box():
+    rz = lambda d: Rotation.from_euler("z", d, degrees=True).as_matrix()  # noqa: E731
+    square = [0.1, 0.1, 0.3]
+    assert len(M.box_symmetries(None, square)) == 1
+    cont = M.box_symmetries({"type": "continuous", "axis": [0, 0, 1]}, square)
+    assert len(cont) == 4 and any(np.allclose(r, rz(90)) for r in cont)
+    assert len(M.box_symmetries({"type": "continuous", "axis": [0, 0, 1]}, [0.1, 0.2, 0.3])) == 2  # 180° only
+    tri = M.box_symmetries({"type": "discrete", "rotations": [rz(120), rz(240)]}, square)
+    assert len(tri) == 1  # a 120° turn does not map the box onto itself
+    for r in cont:
+        b = PoseState(center=np.zeros(3), rotation=r, size=square)
+        assert M.box_iou_3d(b, (np.zeros(3), I, np.array(square))) == pytest.approx(1.0)

@@ -198,3 +198,17 @@ def test_no_memory_growth_over_1000_resets(tasks):
     growth_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
     env.close()
     assert growth_mb < 50, f"peak RSS grew {growth_mb:.1f} MB over 1000 episodes"
+
+
+def test_scorer_treats_symmetric_copies_with_the_same_box_as_correct(tasks):
+    from gizmo_gym.metrics import box_symmetries
+    from gizmo_gym.pose import PoseState
+    from gizmo_gym.scoring import TaskScorer
+
+    task = next(t for t in tasks if t.symmetry)
+    sc = TaskScorer(task)
+    tgt = task.target
+    assert sc.evaluate(tgt)["add_sb_m"] == 0.0
+    for s in box_symmetries(task.symmetry, tgt.size)[1:]:
+        m = sc.evaluate(PoseState(center=tgt.center, rotation=tgt.rotation @ s, size=tgt.size))
+        assert m["add_sb_m"] == 0.0 and m["rotation_error_deg"] < 1e-6 and m["giou_3d"] == pytest.approx(1.0)
