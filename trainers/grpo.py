@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from trainers.config import ConfigError, load_config, to_dict
-from trainers.sft import LoraSettings, apply_overrides, latest_checkpoint
+from trainers.sft import LoraSettings, apply_overrides, latest_checkpoint, set_torch_threads
 
 
 @dataclass
@@ -168,6 +168,8 @@ class GRPORunConfig:
     """``none``, ``tensorboard``, ``wandb``, ``trackio``."""
     seed: int = 0
     """Seed of task draws, sampling and initialisation."""
+    torch_threads: int | None = None
+    """CPU threads for torch (``None``: torch's default; 1 on a shared CPU machine, see ``SFTRunConfig``)."""
     init_sft_config: str | None = None
     """When ``model`` is a local path that does not exist yet, first run ``trainers.sft`` with this YAML (whose
     ``output_dir``/final must be ``model``); lets the CPU demo run from a fresh clone."""
@@ -335,6 +337,12 @@ def _trainer_class():
                     r.logps += [0.0] * len(suffix_ids)
                     r.images += imgs
             return rollouts
+
+        def sample_rewards(self, seeds: list[int]) -> list[float]:
+            """Roll out K episodes of each task seed with the current policy (no training) and return their final
+            rewards, grouped by seed: a fixed-task measurement of the policy for monitoring and tests."""
+            self._gen_image_cache = {}
+            return [r.reward for r in self._rollout_groups(list(seeds))]
 
         # ----------------------------------------------------------------- batch
         def _generate_and_score_completions(self, inputs):
@@ -540,6 +548,7 @@ def build_trainer(cfg: GRPORunConfig, model=None, processor=None, env_factory=No
 def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> dict:
     """Run GRPO end to end; returns the summary written to ``output_dir/metrics.json``."""
     t0 = time.perf_counter()
+    set_torch_threads(cfg.torch_threads)
     if model is None and cfg.init_sft_config and not Path(cfg.model).exists():
         from trainers import sft
 

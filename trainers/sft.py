@@ -107,6 +107,9 @@ class SFTRunConfig:
     """``none``, ``tensorboard``, ``wandb``, ``trackio``."""
     seed: int = 0
     """Seed of initialisation order, shuffling and dropout."""
+    torch_threads: int | None = None
+    """CPU threads for torch (``None``: torch's default). On a shared, oversubscribed CPU machine 1 thread was
+    ~15x faster than 2 (OpenMP threads spin-waiting for each other); see docs/training.md."""
     scripted_warmup: ScriptedWarmup | None = None
     """CPU demo only: when ``dataset`` does not exist, record this scripted warm-up set from the env into it
     (:mod:`trainers.warmup`); real runs point ``dataset`` at ``expert.generate`` output instead."""
@@ -202,6 +205,16 @@ def _has_accelerator() -> bool:
     return torch.cuda.is_available()
 
 
+def set_torch_threads(n: int | None) -> None:
+    """``torch.set_num_threads(n)`` when ``n`` is given (CPU runs)."""
+    if n is not None:
+        import torch
+
+        if n < 1:
+            raise ConfigError(f"torch_threads must be >= 1, got {n}")
+        torch.set_num_threads(n)
+
+
 def latest_checkpoint(output_dir: str | Path) -> str | None:
     """The newest ``checkpoint-N`` directory in ``output_dir``, or ``None``."""
     from transformers.trainer_utils import get_last_checkpoint
@@ -216,6 +229,7 @@ def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
     The model and processor are saved to ``output_dir/final`` and the summary to ``output_dir/metrics.json``.
     """
     t0 = time.perf_counter()
+    set_torch_threads(cfg.torch_threads)
     if train_dataset is None and cfg.scripted_warmup is not None and not Path(cfg.dataset).exists():
         from trainers.warmup import scripted_warmup_dataset
 

@@ -33,3 +33,4 @@ tis_clip: 2.0
 save_steps: 1000
 resume: false
 seed: 0
+torch_threads: 1         # shared 2-core machine: 1 thread avoids OpenMP spin-wait slowdowns

@@ -20,3 +20,4 @@ dtype: float32
 bf16: false
 gradient_checkpointing: false
 seed: 0
+torch_threads: 1         # shared 2-core machine: 1 thread avoids OpenMP spin-wait slowdowns

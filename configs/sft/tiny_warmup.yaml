@@ -23,3 +23,4 @@ save_steps: 1000
 save_total_limit: 1
 resume: false
 seed: 0
+torch_threads: 1         # shared 2-core machine: 1 thread avoids OpenMP spin-wait slowdowns

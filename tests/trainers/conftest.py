@@ -1,6 +1,17 @@
 """Shared fixtures for the trainer tests: one tiny VLM per session, built offline."""
 
 import pytest
+import torch
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Trainer tests run with one torch thread: on the shared 2-core machine two OpenMP threads spin-waiting
+    for each other made the tiny model's forward ~15x slower. Restored afterwards for other test packages."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="session")

@@ -96,7 +96,7 @@ def test_rollouts_are_trained_on_exactly_what_was_sampled(tiny_vlm_dir, tmp_path
 def test_tiny_grpo_run_moves_every_parameter_and_raises_reward(tmp_path):
     """SFT warm start on scripted env episodes, then whole GRPO iterations with dynamic sampling on the easy
     task variant: rejections are logged, every trainable parameter moves, the reward of the sampled rollouts
-    rises. Sizes are cut from configs/grpo/tiny.yaml to fit the slow-test budget (56 px images)."""
+    rises on fixed held-out tasks. Sizes are cut from configs/grpo/tiny.yaml for the slow-test budget (56 px)."""
     from trainers import sft
     from trainers.warmup import ScriptedWarmup
 
@@ -108,12 +108,14 @@ def test_tiny_grpo_run_moves_every_parameter_and_raises_reward(tmp_path):
         logging_steps=10, resume=False)
     sft.train(sft_cfg)
     cfg = GRPORunConfig(
-        model=str(tmp_path / "sft" / "final"), output_dir=str(tmp_path / "grpo"), iterations=6,
+        model=str(tmp_path / "sft" / "final"), output_dir=str(tmp_path / "grpo"), iterations=4,
         prompts_per_iteration=2, num_generations=8, per_device_train_batch_size=8, max_new_tokens_per_turn=40,
         max_completion_length=1024, max_sampling_rounds=2, learning_rate=1e-4, save_steps=1000, resume=False,
         env=EnvSettings(initializer="sam3d", task_config=EASY, max_turns=3, image_size=56, ortho=False,
                         system_prompt=prompt))
     trainer = build_trainer(cfg)
+    held_out = [555_000 + i for i in range(3)]  # fixed tasks, never trained on, K = 8 rollouts each
+    reward_before = sum(trainer.sample_rewards(held_out)) / (3 * cfg.num_generations)
     before = {k: p.detach().clone() for k, p in trainer.model.named_parameters() if p.requires_grad}
     trainer.train()
     its = trainer.iteration_log
@@ -121,7 +123,7 @@ def test_tiny_grpo_run_moves_every_parameter_and_raises_reward(tmp_path):
     assert sum(i["rejected"]["same_level"] + i["rejected"]["incomplete"] for i in its) > 0
     still = [k for k, p in trainer.model.named_parameters() if k in before and torch.equal(before[k], p.detach())]
     assert not still, f"trainable parameters that never moved: {still[:5]}"
-    first = sum(i["reward_all_sampled"] for i in its[:2]) / 2
-    last = sum(i["reward_all_sampled"] for i in its[-2:]) / 2
-    print(f"reward of all sampled rollouts: first two iterations {first:.3f}, last two {last:.3f}")
-    assert last > first + 0.05
+    reward_after = sum(trainer.sample_rewards(held_out)) / (3 * cfg.num_generations)
+    print(f"held-out mean reward {reward_before:.3f} -> {reward_after:.3f}; per iteration (sampled): "
+          f"{[round(i['reward_all_sampled'], 3) for i in its]}")
+    assert reward_after > reward_before + 0.1
