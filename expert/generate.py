@@ -77,13 +77,10 @@ class DataConfig:
 
     @classmethod
     def from_yaml(cls, path: str | os.PathLike) -> "DataConfig":
-        raw = yaml.safe_load(Path(path).read_text()) or {}
-        unknown = set(raw) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"{path}: unknown keys {sorted(unknown)}")
-        if "initializers" in raw:
-            raw["initializers"] = tuple(raw["initializers"])
-        cfg = cls(**raw)
+        """Load and validate a config; unknown keys or mistyped values raise ``ConfigError``."""
+        from gizmo_gym.config import load_config
+
+        cfg = load_config(path, cls)
         cfg.validate()
         return cfg
 

@@ -1,0 +1,111 @@
+"""Typed configs from YAML: one dataclass per entry point, every field documented, unknown keys rejected.
+
+Used by every entry point's config (``expert.generate``, ``trainers.sft``, ``trainers.grpo``, ...).
+
+``load_config(path, SFTRunConfig)`` reads a YAML mapping into the dataclass; nested dataclass fields take
+nested mappings. A key the dataclass does not declare, or a value of the wrong type, raises
+:class:`ConfigError` naming the field, so a typo in a config never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from pathlib import Path
+
+import yaml
+
+from gizmo_gym.errors import GizmoError
+
+
+class ConfigError(GizmoError, ValueError):
+    """A run config that is missing, unreadable, or has an unknown key or a mistyped value."""
+
+
+def _coerce(name: str, tp, value):
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{name}: expected a mapping, got {type(value).__name__}")
+        return from_dict(tp, value, prefix=f"{name}.")
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(name, a, value)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(f"{name}: {value!r} matches none of {tp}")
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{name}: expected a list, got {type(value).__name__}")
+        if origin is tuple and args and args[-1] is not Ellipsis:  # a fixed-length tuple
+            if len(args) != len(value):
+                raise ConfigError(f"{name}: expected {len(args)} values, got {len(value)}")
+            return tuple(_coerce(f"{name}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value)))
+        inner = args[0] if args else typing.Any
+        out = [_coerce(f"{name}[{i}]", inner, v) for i, v in enumerate(value)]
+        return tuple(out) if origin is tuple else out
+    if origin is dict or tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{name}: expected a mapping, got {type(value).__name__}")
+        return dict(value)
+    if tp is typing.Any:
+        return value
+    if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if tp is float and isinstance(value, str):
+        try:  # YAML 1.1 reads "1e-4" as a string
+            return float(value)
+        except ValueError:
+            pass
+    if tp in (int, str, bool) and isinstance(value, tp) and not (tp is int and isinstance(value, bool)):
+        return value
+    raise ConfigError(f"{name}: expected {getattr(tp, '__name__', tp)}, got {value!r}")
+
+
+def from_dict(cls, data: dict, prefix: str = ""):
+    """Build dataclass ``cls`` from a mapping, checking keys and types (see module docstring)."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"unknown config key(s) {', '.join(prefix + k for k in unknown)}; "
+                          f"known: {', '.join(sorted(fields))}")
+    kwargs = {k: _coerce(prefix + k, hints[k], v) for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except TypeError as e:  # a required field is missing
+        raise ConfigError(f"{prefix or cls.__name__}: {e}") from e
+
+
+def load_config(path: str | Path, cls):
+    """Read YAML file ``path`` into dataclass ``cls``.
+
+    Args:
+        path: a YAML file holding one mapping.
+        cls: the run-config dataclass.
+
+    Raises:
+        ConfigError: the file is missing or not a mapping, or a key/value does not fit ``cls``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from e
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return from_dict(cls, data)
+
+
+def to_dict(cfg) -> dict:
+    """The config as plain data (for logging the hyperparameter table and writing ``config.yaml``)."""
+    return dataclasses.asdict(cfg)
