@@ -133,20 +133,22 @@ class TaskGenConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TaskGenConfig":
-        return _dc_from_dict(cls, d, "config")
+        from gizmo_gym.config import ConfigError, from_dict
+
+        try:
+            return from_dict(cls, d)
+        except ConfigError as e:
+            raise TaskError(f"config: {e}") from None
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "TaskGenConfig":
-        """Load a config; unknown keys raise ``TaskError``."""
-        import yaml
+        """Load a config (``gizmo_gym.config``: unknown keys and mistyped values raise ``TaskError``)."""
+        from gizmo_gym.config import ConfigError, load_config
 
-        p = Path(path)
-        if not p.is_file():
-            raise TaskError(f"config: no file {p}")
-        d = yaml.safe_load(p.read_text()) or {}
-        if not isinstance(d, dict):
-            raise TaskError(f"config: {p} must hold a mapping")
-        return cls.from_dict(d)
+        try:
+            return load_config(path, cls)
+        except ConfigError as e:
+            raise TaskError(f"config: {e}") from None
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))

@@ -110,8 +110,10 @@ def test_config_validation_and_yaml(tmp_path):
         TaskGenConfig(families=("kitchen",))
     with pytest.raises(TaskError, match="initializer"):
         TaskGenConfig(initializer="icp")
-    with pytest.raises(TaskError, match="unknown keys"):
+    with pytest.raises(TaskError, match="unknown config key.*num_frame"):
         TaskGenConfig.from_dict({"num_frame": 3})
+    with pytest.raises(TaskError, match="num_frames: expected int"):
+        TaskGenConfig.from_dict({"num_frames": "many"})
     p = tmp_path / "c.yaml"
     p.write_text("name: t\nnum_frames: 12\ndepth_noise: {sigma0_m: 0.002}\ninitializer_config: {random_rot_deg: 90}\n")
     c = TaskGenConfig.from_yaml(p)
