@@ -168,6 +168,9 @@ class GRPORunConfig:
     """``none``, ``tensorboard``, ``wandb``, ``trackio``."""
     seed: int = 0
     """Seed of task draws, sampling and initialisation."""
+    eval_tasks: int = 0
+    """Held-out tasks (fixed seeds, never trained on) rolled out K times with the policy before and after
+    training; their mean reward goes to ``metrics.json`` as a controlled learning measurement."""
     torch_threads: int | None = None
     """CPU threads for torch (``None``: torch's default; 1 on a shared CPU machine, see ``SFTRunConfig``)."""
     init_sft_config: str | None = None
@@ -476,6 +479,14 @@ def _trainer_class():
     return GizmoGRPOTrainer
 
 
+HELD_OUT_SEED_BASE = 555_000
+"""Seeds of the held-out evaluation tasks (disjoint from the training and refill seed streams)."""
+
+
+def _mean(values: list[float]) -> float:
+    return sum(values) / max(len(values), 1)
+
+
 def task_seed_dataset(n: int, seed: int):
     """The prompt dataset GRPOTrainer iterates: one row per task seed (the env owns the task content)."""
     from datasets import Dataset
@@ -566,7 +577,10 @@ def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> d
     for k, v in to_dict(cfg).items():
         print(f"   {k:28s} {v}")
     resume = latest_checkpoint(cfg.output_dir) if cfg.resume else None
+    held_out = [HELD_OUT_SEED_BASE + i for i in range(cfg.eval_tasks)]
+    held_before = _mean(trainer.sample_rewards(held_out)) if held_out else None
     trainer.train(resume_from_checkpoint=resume)
+    held_after = _mean(trainer.sample_rewards(held_out)) if held_out else None
     final = Path(cfg.output_dir) / "final"
     trainer.save_model(str(final))
     trainer.processing_class.save_pretrained(str(final))
@@ -580,13 +594,18 @@ def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> d
         "wall_s": wall,
         "resumed_from": resume,
         "final_dir": str(final),
+        "held_out_reward": {"tasks": len(held_out), "before": held_before, "after": held_after},
     }
     Path(cfg.output_dir).mkdir(parents=True, exist_ok=True)
     Path(cfg.output_dir, "metrics.json").write_text(json.dumps(summary, indent=2, default=float))
     its = trainer.iteration_log
     if its:
         print(f"== done: {len(its)} iterations in {wall:.1f} s; reward {its[0]['reward_mean']:.3f} -> "
-              f"{its[-1]['reward_mean']:.3f}; rollout {sum(i['rollout_s'] for i in its) / len(its):.1f} s/iteration")
+              f"{its[-1]['reward_mean']:.3f} (kept batches); rollout {sum(i['rollout_s'] for i in its) / len(its):.1f} "
+              f"s/iteration")
+    if held_out:
+        print(f"== held-out tasks ({len(held_out)} x K={cfg.num_generations}): mean reward {held_before:.3f} -> "
+              f"{held_after:.3f}")
     return summary
 
 

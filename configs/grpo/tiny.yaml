@@ -15,6 +15,7 @@ env:
   exclude_symmetric: true
   system_prompt: "Align the asset. Reply with one action tag: update_pose, switch_obs, permute_axis or stop."
 iterations: 4
+eval_tasks: 3              # held-out tasks x K rollouts, measured before and after training
 prompts_per_iteration: 2
 num_generations: 8
 temperature: 0.7

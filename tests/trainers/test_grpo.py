@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from trainers.config import ConfigError, load_config
-from trainers.grpo import EnvSettings, GRPORunConfig, build_trainer
+from trainers.grpo import HELD_OUT_SEED_BASE, EnvSettings, GRPORunConfig, build_trainer
 from trainers.recipe import dapo_loss, tis_weights
 
 REPO = Path(__file__).resolve().parents[2]
@@ -114,7 +114,7 @@ def test_tiny_grpo_run_moves_every_parameter_and_raises_reward(tmp_path):
         env=EnvSettings(initializer="sam3d", task_config=EASY, max_turns=3, image_size=56, ortho=False,
                         system_prompt=prompt))
     trainer = build_trainer(cfg)
-    held_out = [555_000 + i for i in range(3)]  # fixed tasks, never trained on, K = 8 rollouts each
+    held_out = [HELD_OUT_SEED_BASE + i for i in range(3)]  # fixed tasks, never trained on, K = 8 rollouts each
     reward_before = sum(trainer.sample_rewards(held_out)) / (3 * cfg.num_generations)
     before = {k: p.detach().clone() for k, p in trainer.model.named_parameters() if p.requires_grad}
     trainer.train()
