@@ -130,8 +130,8 @@ def load_scenes(spec: str, config: RunConfig) -> list[SceneInput]:
     rgbs = [capture_rgb(cap, f) for f in range(len(cap))]
     pts, cols = fuse_frames(list(cap.depths), rgbs, list(cap.intrinsics), list(cap.poses), voxel_m=rc.voxel_m,
                             max_points=rc.max_points, rng=np.random.default_rng(config.seed))
-    # Task.dataset admits synthetic-*, ycbv and bop:<name>; a parsed real capture is labelled bop:upstream-<name>.
-    return [SceneInput(cap, pts, cols, None, f"bop:upstream-{cap.name}", real_up(root, rc.up))]
+    # a task built by parsing a real capture is labelled upstream:<capture name>
+    return [SceneInput(cap, pts, cols, None, f"upstream:{cap.name}", real_up(root, rc.up))]
 
 
 def real_up(root: Path, up=None) -> tuple[float, float, float]:

@@ -33,7 +33,7 @@ FORMAT_VERSION = 1
 #: File name ending of a task file; ``TaskSet`` collects files with this ending.
 TASK_SUFFIX = ".task.npz"
 
-_DATASET_PREFIXES = ("synthetic-room", "synthetic-clutter", "ycbv", "bop:")
+_DATASET_PREFIXES = ("synthetic-room", "synthetic-clutter", "ycbv", "bop:", "upstream:")
 
 
 @dataclass(eq=False)
@@ -187,7 +187,7 @@ def validate_task(task: Task) -> None:
         if not isinstance(getattr(task, name), str):
             raise TaskError(f"{name}: expected a string")
     if not task.dataset.startswith(_DATASET_PREFIXES):
-        raise TaskError(f"dataset: expected one of {list(_DATASET_PREFIXES[:3])} or 'bop:<name>', got {task.dataset!r}")
+        raise TaskError(f"dataset: expected one of {list(_DATASET_PREFIXES[:3])}, 'bop:<name>' or 'upstream:<capture>', got {task.dataset!r}")
     v = _check_array("asset_vertices", task.asset_vertices, np.float32, (None, 3), finite=True)
     if len(v) < 3:
         raise TaskError("asset_vertices: needs at least 3 vertices")

@@ -193,7 +193,7 @@ def test_noop_episode_is_one_stop_and_keeps_the_representative_box(tiny):
 
 def test_expert_needs_ground_truth(tiny):
     cfg, scene, graph = tiny
-    blind = SceneInput(scene.capture, scene.scene_points, scene.scene_colors, None, "bop:upstream-test")
+    blind = SceneInput(scene.capture, scene.scene_points, scene.scene_colors, None, "upstream:test")
     with pytest.raises(CaptureError, match="needs ground truth"):
         run_scene(blind, "expert", cfg, graph=graph)
     rec = run_scene(blind, "noop", cfg, graph=graph)
