@@ -212,3 +212,18 @@ def test_scorer_treats_symmetric_copies_with_the_same_box_as_correct(tasks):
     for s in box_symmetries(task.symmetry, tgt.size)[1:]:
         m = sc.evaluate(PoseState(center=tgt.center, rotation=tgt.rotation @ s, size=tgt.size))
         assert m["add_sb_m"] == 0.0 and m["rotation_error_deg"] < 1e-6 and m["giou_3d"] == pytest.approx(1.0)
+
+
+@pytest.mark.slow
+def test_async_vector_env_one_context_per_process(tasks):
+    # spawn: this test process has rendered already, and Mesa cannot start a context in a forked child
+    envs = gym.make_vec("GizmoPlacement-v0", num_envs=2, vectorization_mode="async",
+                        vector_kwargs={"context": "spawn"}, tasks=tasks, image_size=S)
+    try:
+        obs, info = envs.reset(seed=0)
+        assert obs["images"].shape == (2, envs.single_observation_space["images"].shape[0], S, S, 3)
+        obs, r, term, trunc, info = envs.step(("<stop>{}</stop>", "not an action"))
+        assert term.tolist() == [True, True] and info["action"]["valid"].tolist() == [True, False]
+        assert r[1] == 0.0
+    finally:
+        envs.close()
