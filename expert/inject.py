@@ -126,7 +126,7 @@ class InjectingExpert:
     def act(self, state: PoseState, target: PoseState, turns_left: int, symmetry: dict | None = None) -> tuple[str, bool, dict | None]:
         turn = self._turn
         self._turn += 1
-        pending = self.expert._pending  # a permutation chosen after switch_obs, about to be emitted
+        pending = self.expert.pending_permutation  # chosen after switch_obs, about to be emitted
         clean = self.expert.act_action(state, target, turns_left, symmetry)
         cfg = self.config
         eligible_turn = (

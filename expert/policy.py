@@ -107,6 +107,11 @@ class ExpertPolicy:
             self.rng = np.random.default_rng(seed)
         self._pending = None
 
+    @property
+    def pending_permutation(self) -> PermuteAxis | None:
+        """The permutation chosen with the last ``switch_obs``, to be emitted next (None otherwise)."""
+        return None if self._pending is None else self._pending[0]
+
     # -------------------------------------------------------------- decisions
     def best_permutation(self, state: PoseState, target: PoseState, symmetry: dict | None = None) -> PermuteAxis | None:
         """The permutation to apply now, or None when none removes a large, unambiguous part of the error.
