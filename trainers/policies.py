@@ -20,6 +20,8 @@ sequences (with their images) by one turn and returns the new token ids, the sam
 
 from __future__ import annotations
 
+import abc
+
 import random
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -46,7 +48,7 @@ class PolicyInput:
     """The env, for privileged policies (expert, ICP); a VLM policy must not read it."""
 
 
-class Policy:
+class Policy(abc.ABC):
     """Base class: ``reset(seed)`` once per episode, then ``act(PolicyInput) -> str`` once per turn."""
 
     name: str = "policy"
@@ -54,9 +56,9 @@ class Policy:
     def reset(self, seed: int | None = None) -> None:
         """Start a new episode (re-seed any randomness)."""
 
+    @abc.abstractmethod
     def act(self, obs: PolicyInput) -> str:
         """One action text for the current turn."""
-        raise NotImplementedError(f"{type(self).__name__} must implement act()")
 
     def act_batch(self, observations: Sequence[PolicyInput]) -> list[str]:
         """One action text per conversation (default: :meth:`act` on each)."""

@@ -18,6 +18,8 @@ This module imports only numpy and the project's errors.
 
 from __future__ import annotations
 
+import abc
+
 import numpy as np
 
 from gizmo_gym.errors import RenderError
@@ -64,7 +66,7 @@ def look_at_pose(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return m
 
 
-class _CameraBase:
+class _CameraBase(abc.ABC):
     """Shared pose handling: ``cam_to_world``, ``world_to_cam`` and point transforms."""
 
     width: int
@@ -99,15 +101,17 @@ class _CameraBase:
         pc = self.world_to_camera(points)
         return self.camera_to_pixels(pc), pc[:, 2].copy()
 
-    def camera_to_pixels(self, pc: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def camera_to_pixels(self, pc: np.ndarray) -> np.ndarray:
+        """Camera-frame points (N, 3) to pixel coordinates (N, 2)."""
 
     def gl_view_projection(self) -> np.ndarray:
         """World-to-clip 4x4 (float64): ``gl_projection() @ world_to_cam``."""
         return self.gl_projection() @ self.world_to_cam
 
-    def gl_projection(self) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def gl_projection(self) -> np.ndarray:
+        """Camera-to-clip 4x4 (float64) in OpenGL's conventions."""
 
 
 class Camera(_CameraBase):
