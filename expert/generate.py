@@ -3,7 +3,7 @@
     python -m expert.generate --config configs/data/tiny.yaml --num 64 --out data/tiny [--workers 2]
                               [--shard I/N] [--preview]
 
-Output: ``OUT/data/shard-XXXXX.parquet`` (a Hugging Face ``datasets`` Parquet set in TRL's
+Output: ``OUT/data/shard-NNNNN.parquet`` (a Hugging Face ``datasets`` Parquet set in TRL's
 vision-conversation format: ``messages`` with ``{"type": "image"}`` parts and a per-assistant-turn
 ``train`` flag, ``images``, plus metadata columns), ``OUT/manifest.json`` (config, counts, timings) and,
 with ``--preview``, ``OUT/preview.html``. Load it with ``expert.generate.load_conversations(OUT)`` or

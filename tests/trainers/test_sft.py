@@ -41,17 +41,22 @@ def test_configs_load_and_typos_are_rejected(tmp_path):
 def test_collated_batches_supervise_only_trained_assistant_turns(tiny_vlm_dir, tmp_path):
     ds = conversation_dataset(6, seed=3)
     trainer = build_trainer(_cfg(tiny_vlm_dir, tmp_path / "out", max_steps=1), train_dataset=ds)
+    assert_only_trained_turns_supervised(trainer, ds)
+    assert any(not m["train"] for row in ds for m in row["messages"] if m["role"] == "assistant")
+
+
+def assert_only_trained_turns_supervised(trainer, ds):
+    """The collated labels are exactly the train-flagged assistant turns; injected turns stay in the input."""
     tok = trainer.processing_class.tokenizer
     batch = trainer.data_collator([ds[i] for i in range(len(ds))])
     for i, row in enumerate(ds):
         labels = batch["labels"][i]
         supervised = tok.decode(labels[labels != -100].tolist())
-        trained = [m["content"][0]["text"] for m in row["messages"] if m["role"] == "assistant" and m["train"]]
-        injected = [m["content"][0]["text"] for m in row["messages"] if m["role"] == "assistant" and not m["train"]]
+        trained = [m["content"][0]["text"] for m in row["messages"] if m["role"] == "assistant" and m["train"] is not False]
+        injected = [m["content"][0]["text"] for m in row["messages"] if m["role"] == "assistant" and m["train"] is False]
         assert supervised == "".join(t + "<|im_end|>" for t in trained)
         for text in injected:
             assert text in tok.decode(batch["input_ids"][i].tolist()) and text not in supervised
-    assert any(not m["train"] for row in ds for m in row["messages"] if m["role"] == "assistant")
 
 
 def test_checkpoint_resume_and_logged_metrics(tiny_vlm_dir, tmp_path):
@@ -146,10 +151,4 @@ def test_sft_trains_on_expert_generated_conversations(tiny_vlm_dir, tmp_path):
                      per_device_train_batch_size=2, save_steps=100))
     assert run["global_step"] == 2 and all(0 < s < 1 for s in run["supervised_token_share"])
     trainer = build_trainer(_cfg(tiny_vlm_dir, tmp_path / "run2", dataset=str(tmp_path / "expert"), max_steps=1))
-    tok = trainer.processing_class.tokenizer
-    batch = trainer.data_collator([ds[i] for i in range(len(ds))])
-    for i, row in enumerate(ds):
-        labels = batch["labels"][i]
-        supervised = tok.decode(labels[labels != -100].tolist())
-        trained = [m["content"][0]["text"] for m in row["messages"] if m["role"] == "assistant" and m["train"]]
-        assert supervised == "".join(t + "<|im_end|>" for t in trained)
+    assert_only_trained_turns_supervised(trainer, ds)
