@@ -31,7 +31,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -125,16 +125,10 @@ class EvalConfig:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "EvalConfig":
-        import yaml
+        """Load a config through ``gizmo_gym.config`` (unknown keys and mistyped values are rejected)."""
+        from gizmo_gym.config import load_config
 
-        p = Path(path)
-        if not p.is_file():
-            raise GizmoError(f"config: no file {p}")
-        d = yaml.safe_load(p.read_text()) or {}
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise GizmoError(f"config: unknown keys {sorted(unknown)} in {p}")
-        return cls(**d)
+        return load_config(path, cls)
 
 
 def _parse_shard(text: str | None) -> tuple[int, int]:
