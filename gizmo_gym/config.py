@@ -15,11 +15,9 @@ from pathlib import Path
 
 import yaml
 
-from gizmo_gym.errors import GizmoError
+from gizmo_gym.errors import ConfigError
 
-
-class ConfigError(GizmoError, ValueError):
-    """A run config that is missing, unreadable, or has an unknown key or a mistyped value."""
+__all__ = ["ConfigError", "from_dict", "load_config", "to_dict"]
 
 
 def _coerce(name: str, tp, value):
@@ -103,7 +101,10 @@ def load_config(path: str | Path, cls):
         raise ConfigError(f"{path}: not valid YAML ({e})") from e
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
-    return from_dict(cls, data)
+    try:
+        return from_dict(cls, data)
+    except ConfigError as e:  # name the file: "configs/x.yaml: env.num_views: ..."
+        raise ConfigError(f"{path}: {e}") from None
 
 
 def to_dict(cfg) -> dict:

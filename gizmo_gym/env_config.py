@@ -1,0 +1,143 @@
+"""The env's options, documented once, and the one way to build the env from them.
+
+Every caller (``python -m expert``, ``expert.generate``, evaluation, GRPO rollouts, SFT warm-up, ``upstream``)
+builds ``GizmoPlacement-v0`` through :func:`make_env`, which goes through ``gymnasium.make`` (so every env
+gets Gymnasium's ``OrderEnforcing`` and ``PassiveEnvChecker``). A run config that needs an env nests one
+:class:`EnvConfig` under its ``env:`` key instead of re-declaring the options.
+
+Example:
+    >>> cfg = EnvConfig(image_size=64, ortho=False)
+    >>> cfg.kwargs()["image_size"], cfg.kwargs()["ortho"]
+    (64, False)
+    >>> EnvConfig(num_views=5).validate()
+    Traceback (most recent call last):
+    ...
+    gizmo_gym.errors.ConfigError: env.num_views: expected an integer from 1 to 4, got 5
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from gizmo_gym.errors import ConfigError
+
+__all__ = ["ENV_ID", "EnvConfig", "INVALID_POLICIES", "make_env"]
+
+ENV_ID = "GizmoPlacement-v0"
+INVALID_POLICIES = ("terminate", "reject")
+MAX_VIEWS = 4
+"""Main views: the paper shows at most four capture frames."""
+MAX_AUX_VIEWS = 8
+"""Auxiliary views (more frames of the same capture); more would only repeat the evidence."""
+IMAGE_SIZE_RANGE = (32, 2048)
+"""Image side in pixels: below 32 the overlay is unreadable; above 2048 one observation exceeds ~100 MB."""
+ASSET_POINTS_RANGE = (16, 1_000_000)
+"""Surface samples of the asset for ADD-SB: too few make the metric noise; the upper bound keeps it in memory."""
+
+
+def _int(name: str, value, lo: int, hi: int | None = None) -> int:
+    ok = isinstance(value, int) and not isinstance(value, bool) and value >= lo and (hi is None or value <= hi)
+    if not ok:
+        allowed = f"an integer from {lo} to {hi}" if hi is not None else f"an integer >= {lo}"
+        raise ConfigError(f"env.{name}: expected {allowed}, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The options of ``GizmoPlacement-v0`` (the keyword arguments of ``gymnasium.make``).
+
+    YAML: the ``env:`` mapping of a data, SFT warm-up, GRPO, evaluation or upstream config.
+    """
+
+    tasks: str | None = None
+    """A directory of task files (or one task file) to draw from in order; ``None``: generate tasks."""
+    task_config: str | None = None
+    """YAML of a ``gizmo_gym.tasks.TaskGenConfig`` for generated tasks (``None``: the embedded default)."""
+    initializer: str | None = None
+    """Initial-pose distribution: ``random``, ``boxer``, ``any6d``, ``sam3d`` (paper Table 3); ``None`` keeps
+    each task's stored ``x0`` (generated tasks then use the generator's own)."""
+    max_turns: int = 12
+    """Turn budget per episode (the paper's 12); the episode is truncated after it."""
+    num_views: int = 1
+    """Main views (1-4): the captured RGB paired with an overlay render from the same camera."""
+    aux_views: int = 0
+    """Auxiliary overlay views from further capture frames (0-8)."""
+    ortho: bool = True
+    """Add orthographic overlays along the asset's local x, y, z axes."""
+    image_size: int = 448
+    """Side of every image in pixels (32-2048)."""
+    invalid_action: str = "terminate"
+    """``terminate`` (the episode ends) or ``reject`` (state unchanged, the reason is shown, the episode goes
+    on). Either way an episode that emitted an invalid action scores 0 (the paper's rule)."""
+    exclude_symmetric: bool = False
+    """Skip tasks with a symmetry annotation (the paper's RL setting)."""
+    asset_points: int = 2048
+    """Surface samples of the asset used for ADD-SB (16 to 1e6)."""
+
+    def validate(self) -> "EnvConfig":
+        """Check every field; return ``self``.
+
+        Raises:
+            ConfigError: naming the field (``env.<name>``) and what is allowed.
+        """
+        from gizmo_gym.tasks.initializers import INITIALIZERS
+
+        for name in ("tasks", "task_config"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, str) and v):
+                raise ConfigError(f"env.{name}: expected a path or null, got {v!r}")
+        if self.initializer is not None and self.initializer not in INITIALIZERS:
+            raise ConfigError(f"env.initializer: expected one of {list(INITIALIZERS)} or null, got {self.initializer!r}")
+        _int("max_turns", self.max_turns, 1)
+        _int("num_views", self.num_views, 1, MAX_VIEWS)
+        _int("aux_views", self.aux_views, 0, MAX_AUX_VIEWS)
+        _int("image_size", self.image_size, *IMAGE_SIZE_RANGE)
+        _int("asset_points", self.asset_points, *ASSET_POINTS_RANGE)
+        for name in ("ortho", "exclude_symmetric"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"env.{name}: expected true or false, got {getattr(self, name)!r}")
+        if self.invalid_action not in INVALID_POLICIES:
+            raise ConfigError(f"env.invalid_action: expected one of {list(INVALID_POLICIES)}, got {self.invalid_action!r}")
+        return self
+
+    def replace(self, **changes) -> "EnvConfig":
+        """A copy with ``changes`` applied (unknown names raise ``ConfigError``)."""
+        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
+        if unknown:
+            raise ConfigError(f"env: unknown option(s) {unknown}; known: {sorted(f.name for f in dataclasses.fields(self))}")
+        return dataclasses.replace(self, **changes)
+
+    def kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``gymnasium.make(ENV_ID, ...)``."""
+        return dataclasses.asdict(self)
+
+
+def make_env(config: EnvConfig | None = None, *, tasks: Any = None, render_mode: str | None = None, **overrides):
+    """Build ``GizmoPlacement-v0`` through ``gymnasium.make``.
+
+    Args:
+        config: the options (``None``: the defaults, i.e. ``gymnasium.make("GizmoPlacement-v0")``).
+        tasks: in-memory tasks (a ``Task`` or a sequence) instead of ``config.tasks``; for callers that build
+            tasks themselves (e.g. ``upstream``).
+        render_mode: ``None`` or ``"rgb_array"``.
+        **overrides: ``EnvConfig`` fields to replace.
+
+    Returns:
+        The wrapped env; ``env.unwrapped`` is the ``GizmoPlacementEnv``.
+
+    Raises:
+        ConfigError: an unknown option or a value outside its documented range.
+    """
+    import gymnasium as gym
+
+    import gizmo_gym  # noqa: F401  (registers ENV_ID)
+
+    cfg = (config or EnvConfig()).replace(**overrides).validate()
+    kwargs = cfg.kwargs()
+    if tasks is not None:
+        kwargs["tasks"] = tasks
+    return gym.make(ENV_ID, render_mode=render_mode, **kwargs)
+
