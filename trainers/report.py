@@ -112,16 +112,9 @@ def _table_html(rows: dict, policy: str, columns) -> str:
 
 def _composite(obs: dict) -> np.ndarray:
     from gizmo_gym.conversation import observation_images
+    from gizmo_gym.render.tiling import tile_images
 
-    imgs = observation_images(obs)
-    cols = min(4, len(imgs))
-    rows = -(-len(imgs) // cols)
-    s = imgs[0].shape[0]
-    canvas = np.full((rows * s, cols * s, 3), 255, np.uint8)
-    for i, im in enumerate(imgs):
-        r, c = divmod(i, cols)
-        canvas[r * s:(r + 1) * s, c * s:(c + 1) * s] = im
-    return canvas
+    return tile_images(observation_images(obs), per_row=4, fill=255)
 
 
 def _fmt_metrics(m: dict) -> str:

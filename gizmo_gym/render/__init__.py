@@ -6,6 +6,7 @@
   ``OrthoCamera``.
 * :mod:`~gizmo_gym.render.rgbd` — ``MeshInstance`` and ``render_rgbd`` (simulated RGB-D captures).
 * :mod:`~gizmo_gym.render.observation` — ``ObservationRenderer``: every image of a GizmoAct observation.
+* :mod:`~gizmo_gym.render.tiling` — ``tile_images``: images in rows, as one picture.
 * :mod:`~gizmo_gym.render.splat`, :mod:`~gizmo_gym.render.overlay`, :mod:`~gizmo_gym.render.shaders` —
   Morton order and the CPU point splat; box / gizmo / caption overlays; GLSL sources.
 
@@ -16,6 +17,7 @@ from gizmo_gym.render.camera import Camera, OrthoCamera, look_at_pose
 from gizmo_gym.render.context import get_context, release_context, renderer_info
 from gizmo_gym.render.observation import ORTHO_UP, PERMUTE_AXIS_VIEWS, RENDER_MODES, ObservationRenderer
 from gizmo_gym.render.rgbd import MeshInstance, render_rgbd
+from gizmo_gym.render.tiling import tile_images
 
 __all__ = [
     "Camera",
@@ -30,4 +32,5 @@ __all__ = [
     "ORTHO_UP",
     "PERMUTE_AXIS_VIEWS",
     "RENDER_MODES",
+    "tile_images",
 ]
