@@ -27,6 +27,11 @@ from gizmo_gym.errors import RenderError
 __all__ = ["Camera", "OrthoCamera", "look_at_pose"]
 
 
+#: ``|z x up|`` below which ``look_at_pose`` switches to ``fallback_up``: the image's right axis would
+#: come from the up vector's last few significant digits (the capture trajectories' threshold).
+_PARALLEL_FALLBACK = 1e-6
+
+
 def _check_pose(cam_to_world) -> np.ndarray:
     m = np.array(cam_to_world, dtype=np.float64)
     if m.shape != (4, 4) or not np.isfinite(m).all():
@@ -43,13 +48,15 @@ def _check_size(width, height) -> tuple[int, int]:
     return int(width), int(height)
 
 
-def look_at_pose(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at_pose(eye, target, up=(0.0, 0.0, 1.0), *, fallback_up=None) -> np.ndarray:
     """The OpenCV-convention ``cam_to_world`` of a camera at ``eye`` looking at ``target``.
 
-    The image's "up" (-y) is as close to ``up`` (world) as the viewing direction allows.
+    The image's "up" (-y) is as close to ``up`` (world) as the viewing direction allows. With
+    ``fallback_up`` given, an ``up`` (nearly) parallel to the unit viewing direction ``z``
+    (``|z x up| < 1e-6``) is replaced by ``fallback_up`` instead of raising.
 
     Raises:
-        RenderError: if ``eye == target`` or ``up`` is parallel to the viewing direction.
+        RenderError: if ``eye == target`` or the up vector in use is parallel to the viewing direction.
     """
     eye, target, up = (np.asarray(a, dtype=np.float64).reshape(3) for a in (eye, target, up))
     f = target - eye
@@ -57,6 +64,8 @@ def look_at_pose(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
         raise RenderError("look_at: eye and target coincide")
     z = f / np.linalg.norm(f)
     x = np.cross(z, up)
+    if fallback_up is not None and np.linalg.norm(x) < _PARALLEL_FALLBACK:
+        x = np.cross(z, np.asarray(fallback_up, dtype=np.float64).reshape(3))
     if np.linalg.norm(x) < 1e-9:
         raise RenderError("look_at: `up` is parallel to the viewing direction; pass another up vector")
     x /= np.linalg.norm(x)

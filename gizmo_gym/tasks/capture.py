@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gizmo_gym.errors import TaskError
+from gizmo_gym.render.camera import look_at_pose
 
 __all__ = [
     "DepthNoise",
@@ -86,18 +87,10 @@ def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """OpenCV camera-to-world (x right, y down, z forward) at ``eye`` looking at ``target``."""
-    eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-6:
-        x = np.cross(z, [1.0, 0.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, eye
-    return m
+    """OpenCV camera-to-world (x right, y down, z forward) at ``eye`` looking at ``target``:
+    :func:`gizmo_gym.render.look_at_pose`, with world +x as the up vector when ``up`` is (nearly)
+    parallel to the viewing direction, so a trajectory may look straight down."""
+    return look_at_pose(eye, target, up, fallback_up=(1.0, 0.0, 0.0))
 
 
 def orbit_trajectory(center, radius: float, elevation_deg: tuple[float, float], n: int, rng: np.random.Generator,
