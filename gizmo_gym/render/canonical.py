@@ -36,6 +36,9 @@ __all__ = ["ORTHO_UP", "signed_axis", "ortho_frame", "canonical_resolution", "Ca
 
 #: Signed view axis -> the local axis shown as image "up" in that orthographic view.
 ORTHO_UP = {"+x": "z", "-x": "z", "+y": "z", "-y": "z", "+z": "y", "-z": "y"}
+#: G-buffer texels per output pixel along the larger visible box side: with nearest-texel resampling a
+#: silhouette then lands within a quarter pixel of where a direct GL render puts it.
+TEXELS_PER_PIXEL = 2.0
 
 
 def signed_axis(axis: str) -> str:
@@ -73,7 +76,7 @@ def canonical_resolution(image_size: int, ortho_margin: float, half_width: float
     The larger visible box side spans ``image_size / (1 + 2 ortho_margin)`` output pixels; the G-buffer
     covers ``2 half_width`` canonical units (a little more than the unit box).
     """
-    return int(np.ceil(2.0 * image_size * 2.0 * half_width / (1.0 + 2.0 * ortho_margin)))
+    return int(np.ceil(TEXELS_PER_PIXEL * image_size * 2.0 * half_width / (1.0 + 2.0 * ortho_margin)))
 
 
 @dataclass

@@ -51,16 +51,37 @@ from gizmo_gym.render.camera import Camera, OrthoCamera
 from gizmo_gym.render.canonical import ORTHO_UP, CanonicalView, canonical_resolution, composite_view, ortho_frame, signed_axis
 from gizmo_gym.render.context import context_generation, get_context
 from gizmo_gym.render.overlay import box_overlay, draw_caption, draw_labels, gizmo_overlay
-from gizmo_gym.render.rgbd import DEFAULT_LIGHT_CAM
+from gizmo_gym.render.rgbd import DEFAULT_AMBIENT, DEFAULT_LIGHT_CAM
 from gizmo_gym.render.shaders import program
-from gizmo_gym.render.splat import crop_indices, estimate_point_spacing, morton_order, splat_points
+from gizmo_gym.render.splat import MAX_SPLAT_RADIUS_PX, crop_indices, estimate_point_spacing, morton_order, splat_points
 
 __all__ = ["ObservationRenderer", "ORTHO_UP", "PERMUTE_AXIS_VIEWS", "RENDER_MODES"]
 
 RENDER_MODES = ("default", "permute_axis")
 #: The six asset-only views of ``permute_axis`` mode, in order.
 PERMUTE_AXIS_VIEWS = ("+x", "-x", "+y", "-y", "+z", "-z")
-_AMBIENT = 0.35  #: ambient term of the asset shading (the rest is Lambert from the headlight)
+_AMBIENT = DEFAULT_AMBIENT
+#: Default splat radius in units of the cloud's median nearest-neighbour spacing: splats of
+#: neighbouring points just overlap, so a sampled surface shows no holes between them.
+POINT_RADIUS_SPACING = 0.6
+#: Gizmo arrow length as a fraction of the box's largest side: the tips reach beyond the box faces
+#: (at most half a side from the centre), so each arrow and its letter read outside the box.
+GIZMO_LENGTH = 0.75
+#: In an orthographic view the arrows are at most this fraction of the view's half width, so the tips
+#: and their letters stay inside the frame whatever the box's aspect ratio.
+ORTHO_GIZMO_MAX = 0.85
+#: Gap (m) between an orthographic camera and the box's bounding sphere grown by the cloud crop
+#: margin: the near plane (0.01 m) never clips the cropped cloud.
+ORTHO_CAMERA_CLEARANCE_M = 0.05
+#: Distance (canonical units) between a canonical G-buffer camera and the unit box's bounding sphere.
+CANONICAL_CAMERA_CLEARANCE = 0.1
+#: Largest canonical G-buffer side (texels): bounds the texture size and the memory (14 bytes per
+#: texel and axis) at very large image sizes.
+MAX_CANONICAL_RESOLUTION = 4096
+#: GL_POINTS size cap (px): the same largest square, ``2 r + 1`` pixels a side, as the CPU splat.
+GL_MAX_POINT_SIZE_PX = 2.0 * MAX_SPLAT_RADIUS_PX + 1.0
+#: Vertices (20 bytes each) the overlay buffer holds before it has to grow: a box and a gizmo need ~130.
+_FLAT_VBO_VERTICES = 4096
 _QUAD = np.array([[-1, -1], [1, -1], [-1, 1], [-1, 1], [1, -1], [1, 1]], dtype=np.float32)
 
 
@@ -180,7 +201,7 @@ class ObservationRenderer:
             pts, cols = pts[order], cols[order]
         self._points = np.ascontiguousarray(pts, dtype=np.float32)
         self._colors = np.ascontiguousarray(cols, dtype=np.uint8)
-        self.point_radius = float(point_radius) if point_radius is not None else 0.6 * estimate_point_spacing(pts)
+        self.point_radius = float(point_radius) if point_radius is not None else POINT_RADIUS_SPACING * estimate_point_spacing(pts)
         if not (np.isfinite(self.point_radius) and self.point_radius > 0):
             raise RenderError(f"point_radius must be positive, got {self.point_radius}")
 
@@ -226,7 +247,7 @@ class ObservationRenderer:
         self._gen = -1
         # canonical G-buffers of the orthographic views (CPU arrays: they survive a context release)
         self._canonical: dict[str, CanonicalView] = {}
-        self._canon_res = min(4096, canonical_resolution(S, self.ortho_margin, _CANON_HALF))
+        self._canon_res = min(MAX_CANONICAL_RESOLUTION, canonical_resolution(S, self.ortho_margin, _CANON_HALF))
         # the finished tiles of the last rendered state, by caption (the env may render a state twice)
         self._tile_cache: tuple[bytes, dict[str, np.ndarray]] = (b"", {})
 
@@ -244,7 +265,7 @@ class ObservationRenderer:
         gpu["asset_vao"] = ctx.vertex_array(mesh, layout, index_buffer=gpu["asset_ibo"], index_element_size=4)
         gpu["quad_vbo"] = ctx.buffer(_QUAD.tobytes())
         gpu["layer_vao"] = ctx.vertex_array(program("layer"), [(gpu["quad_vbo"], "2f", "in_ndc")])
-        gpu["flat_vbo"] = ctx.buffer(reserve=4096 * 20, dynamic=True)
+        gpu["flat_vbo"] = ctx.buffer(reserve=_FLAT_VBO_VERTICES * 20, dynamic=True)
         gpu["flat_vao"] = ctx.vertex_array(program("flat2d"), [(gpu["flat_vbo"], "2f 3f", "in_px", "in_color")])
         splat = self._cloud_splat
         if splat == "auto":
@@ -301,7 +322,7 @@ class ObservationRenderer:
         ortho = isinstance(camera, OrthoCamera)
         prog["u_ortho"].value = ortho
         prog["u_radius_px_m"].value = float(self.point_radius * (camera.pixels_per_metre if ortho else camera.K[0, 0]))
-        prog["u_max_px"].value = 17.0
+        prog["u_max_px"].value = GL_MAX_POINT_SIZE_PX
         if indices is None:
             gpu["pts_vao"].render(moderngl.POINTS)
         else:  # the crop as an index buffer
@@ -339,7 +360,7 @@ class ObservationRenderer:
         visible = [size[i] for i in range(3) if e[i] == 0]
         half = 0.5 * max(visible) * (1.0 + 2.0 * self.ortho_margin)
         pad = self.crop_margin * float(size.max())
-        dist = 0.5 * float(np.linalg.norm(size)) + pad + 0.05
+        dist = 0.5 * float(np.linalg.norm(size)) + pad + ORTHO_CAMERA_CLEARANCE_M
         pose = np.eye(4)
         pose[:3, 0], pose[:3, 1], pose[:3, 2] = right, down, fwd
         pose[:3, 3] = state.center + (r @ e) * dist
@@ -363,7 +384,7 @@ class ObservationRenderer:
             if name == "gbuf_uc":
                 program(name)["u_color"].value = self._asset_color
         e, up, right = ortho_frame(axis)
-        dist = 0.5 * np.sqrt(3.0) + 0.1
+        dist = 0.5 * np.sqrt(3.0) + CANONICAL_CAMERA_CLEARANCE
         pose = np.eye(4)
         pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, -up, -e, e * dist
         cam = OrthoCamera(pose, _CANON_HALF, R, R, near=0.01, far=2.0 * dist + 1.0)
@@ -439,7 +460,7 @@ class ObservationRenderer:
         axes = [_signed(a) for a in ortho_axes] if mode == "default" else list(PERMUTE_AXIS_VIEWS)
         gpu = self._ensure_gpu()
         S = self.image_size
-        glen = 0.75 * float(st.size.max())
+        glen = GIZMO_LENGTH * float(st.size.max())
         composite = gpu["splat"] == "cpu"  # orthographic views from the canonical G-buffers
 
         # tiles already rendered for exactly this state (same pose bytes) are reused as they are
@@ -463,7 +484,7 @@ class ObservationRenderer:
             cap = f"{prefix} {a} | right {right}, up +{ORTHO_UP[a]}"
             ortho_captions.append(cap)
             layer = ("ortho", a) if mode == "default" else None
-            tiles.append(_Tile(cap, cam, layer, min(glen, 0.85 * cam.half_width), axis=a, composite=composite))
+            tiles.append(_Tile(cap, cam, layer, min(glen, ORTHO_GIZMO_MAX * cam.half_width), axis=a, composite=composite))
         seen = set()
         todo = []
         for t in tiles:  # each distinct image once, and only if not cached for this state

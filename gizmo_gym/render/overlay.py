@@ -29,6 +29,9 @@ __all__ = [
 BOX_COLOR = (255, 255, 0)  #: the 3D box wireframe
 AXIS_COLORS = ((255, 0, 0), (0, 255, 0), (0, 0, 255))  #: gizmo local x / y / z
 OUTLINE_COLOR = (0, 0, 0)  #: dark outline under each gizmo axis, so it reads on any background
+#: An axis projecting shorter than this (px) points at or away from the viewer: an arrow that short has
+#: no readable head, so a square marker at its tip is drawn instead.
+MARKER_BELOW_PX = 6.0
 
 
 def _clip_segments(a: np.ndarray, b: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -96,7 +99,7 @@ def gizmo_overlay(state: PoseState, camera, length_m: float, half_width: float =
         dx, dy = x1 - x0, y1 - y0
         length = math.hypot(dx, dy)
         color = AXIS_COLORS[i]
-        if length < 6.0:  # pointing at / away from the viewer: a marker at the tip
+        if length < MARKER_BELOW_PX:  # pointing at / away from the viewer: a marker at the tip
             for hw, c in ((4.5, OUTLINE_COLOR), (3.0, color)):  # a square of half side hw
                 _quad(verts, x1, y1, x1, y1, hw)
                 cols.extend([c] * 6)

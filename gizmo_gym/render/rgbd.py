@@ -18,10 +18,15 @@ from gizmo_gym.render.camera import Camera, OrthoCamera
 from gizmo_gym.render.context import context_cache, get_context
 from gizmo_gym.render.shaders import program
 
-__all__ = ["MeshInstance", "render_rgbd", "DEFAULT_LIGHT_CAM"]
+__all__ = ["MeshInstance", "render_rgbd", "DEFAULT_LIGHT_CAM", "DEFAULT_AMBIENT"]
 
 #: Default light: a headlight from the camera's upper left, in the camera frame (x right, y down, z forward).
 DEFAULT_LIGHT_CAM = np.array([-0.4, -0.6, -1.0]) / np.linalg.norm([-0.4, -0.6, -1.0])
+#: Default ambient term of the flat shading (the rest is Lambert from the light): faces turned away
+#: from the headlight stay readable, at about a third of their colour.
+DEFAULT_AMBIENT = 0.35
+#: Framebuffer sizes ``render_rgbd`` keeps on the context (a task renders at one or two sizes).
+_CACHED_FBO_SIZES = 4
 
 
 @dataclass
@@ -69,7 +74,7 @@ def _mrt_framebuffer(width: int, height: int):
     fbo = cache.get((width, height))
     if fbo is None:
         ctx = get_context()
-        if len(cache) >= 4:  # keep a few sizes only
+        if len(cache) >= _CACHED_FBO_SIZES:
             old = cache.pop(next(iter(cache)))
             for att in (*old.color_attachments, old.depth_attachment):
                 att.release()
@@ -92,7 +97,7 @@ def render_rgbd(
     camera: Camera | OrthoCamera,
     *,
     light_dir=None,
-    ambient: float = 0.35,
+    ambient: float = DEFAULT_AMBIENT,
     background=(0, 0, 0),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render meshes from a camera into colour, depth and ids.

@@ -21,6 +21,13 @@ from gizmo_gym.errors import RenderError
 
 __all__ = ["morton_order", "estimate_point_spacing", "crop_indices", "splat_points"]
 
+#: Largest splat radius (px): a point right in front of the camera covers at most 17 x 17 pixels
+#: instead of painting a large square over the view.
+MAX_SPLAT_RADIUS_PX = 8.0
+#: Spacing (m) assumed when a cloud has fewer than two distinct points: a typical depth-sensor
+#: sample spacing at about 1 m.
+FALLBACK_SPACING_M = 0.005
+
 
 def _spread_bits(x: np.ndarray) -> np.ndarray:
     """Insert two zero bits between each of the low 21 bits of ``x`` (uint64)."""
@@ -50,12 +57,12 @@ def estimate_point_spacing(points: np.ndarray, sample: int = 2000, seed: int = 0
 
     p = np.asarray(points, dtype=np.float64)
     if len(p) < 2:
-        return 0.005
+        return FALLBACK_SPACING_M
     rng = np.random.default_rng(seed)
     idx = rng.choice(len(p), size=min(sample, len(p)), replace=False)
     d, _ = cKDTree(p).query(p[idx], k=2)
     spacing = float(np.median(d[:, 1]))
-    return spacing if spacing > 0 else 0.005
+    return spacing if spacing > 0 else FALLBACK_SPACING_M
 
 
 @numba.njit(cache=True, nogil=True)
@@ -145,7 +152,7 @@ def splat_points(
     *,
     indices: np.ndarray | None = None,
     point_radius: float,
-    max_radius_px: float = 8.0,
+    max_radius_px: float = MAX_SPLAT_RADIUS_PX,
     out_color: np.ndarray | None = None,
     out_depth: np.ndarray | None = None,
     gl_rows: bool = False,
