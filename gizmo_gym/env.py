@@ -60,7 +60,8 @@ class GizmoPlacementEnv(gym.Env):
 
     **Success Conditions.** The final step's reward is the quantized reward of Eq. 7: joint success
     needs GIoU >= 0.85 and rotation error <= 10°; the maximum, 9/8, needs GIoU >= 0.925, rotation error
-    <= 5° and a ``stop``. An invalid action scores 0 (and ends the episode under ``invalid_action="terminate"``).
+    <= 5° and a ``stop``. An episode that emitted an invalid action scores 0 under both ``invalid_action``
+    policies; the policy only decides whether the episode goes on.
 
     Args:
         tasks: a task directory / task file path, a ``Task``, or a sequence of tasks. None = generate.
@@ -71,8 +72,9 @@ class GizmoPlacementEnv(gym.Env):
         aux_views: auxiliary overlay views from further capture frames.
         ortho: add orthographic overlays along the local x, y, z axes.
         image_size: every image is ``image_size x image_size`` RGB.
-        invalid_action: ``"terminate"`` (episode ends, reward 0) or ``"reject"`` (state unchanged, the
-            reason appears in the next prompt, the turn counts).
+        invalid_action: ``"terminate"`` (the episode ends) or ``"reject"`` (state unchanged, the reason
+            appears in the next prompt, the turn counts, the episode goes on). Either way the episode's
+            final reward is 0.
         exclude_symmetric: skip tasks with a symmetry annotation (the paper's RL setting).
         asset_points: surface samples of the asset used for ADD-SB.
         render_mode: None or ``"rgb_array"`` (one labelled composite of the current images).
@@ -271,9 +273,8 @@ class GizmoPlacementEnv(gym.Env):
         info = self._info(parsed, valid, reason)
         reward = 0.0
         if ep.done:
-            m = info["metrics"]
-            ok = valid and not (ep.invalid and self.invalid_action == "terminate")
-            reward = quantized_reward(m["giou_3d"], m["rotation_error_deg"], stopped=stopped, valid=ok)
+            m = info["metrics"]  # an episode that emitted an invalid action scores 0 under either policy
+            reward = quantized_reward(m["giou_3d"], m["rotation_error_deg"], stopped=stopped, valid=not ep.invalid)
         return obs, float(reward), bool(terminated), bool(truncated), info
 
     def _info(self, parsed, valid: bool, reason: str | None) -> dict:

@@ -11,7 +11,8 @@ rot. ``e``  e > 30°             10° < e <= 30°        5° < e <= 10°        
 
 A boundary value belongs to the better level (g = 0.85 is success; e = 10° is success). NaN inputs are
 level 0. ``S = [l_g >= 2][l_R >= 2]`` and ``r = S/8 (4 + 2[l_g = 3] + 2[l_R = 3] + [stopped])``, so
-``r ∈ {0, 4/8, 5/8, 6/8, 7/8, 1, 9/8}``; an episode that emitted an invalid action scores 0.
+``r ∈ {0, 4/8, 5/8, 6/8, 7/8, 1, 9/8}``; an episode that emitted an invalid action scores 0, whether the
+env ended it there (``invalid_action="terminate"``) or let it go on (``"reject"``).
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def rotation_level(rotation_error_deg: float) -> int:
 
 
 def quantized_reward(giou: float, rotation_error_deg: float, stopped: bool, valid: bool = True) -> float:
-    """Eq. 7 of the paper.
+    """Eq. 7 of the paper. ``valid=False`` (the episode emitted an invalid action on any turn) gives 0.
 
     Example:
         >>> quantized_reward(0.95, 3.0, stopped=True)

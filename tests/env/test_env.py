@@ -10,6 +10,8 @@ from gymnasium.utils.env_checker import check_env
 from scipy.spatial.transform import Rotation
 
 import gizmo_gym  # noqa: F401  (registers the env)
+from expert.policy import ExpertPolicy
+from gizmo_gym.conversation import build_conversation, observation_images
 from gizmo_gym.env import GizmoPlacementEnv
 from gizmo_gym.rewards import MAX_REWARD
 
@@ -31,10 +33,25 @@ def exact_actions(state, target):
     return "<update_pose>" + json.dumps(body) + "</update_pose>"
 
 
+def expert_episode(env, info):
+    """Let the clean expert act from the current state until the episode ends.
+
+    Returns the last step's ``(obs, reward, terminated, truncated, info)`` and the action texts."""
+    policy, u, texts = ExpertPolicy(seed=0), env.unwrapped, []
+    while True:
+        texts.append(policy.act(u.state, u.task.target, info["turns_left"], u.task.symmetry))
+        obs, r, term, trunc, info = env.step(texts[-1])
+        if term or trunc:
+            return obs, r, term, trunc, info, texts
+
+
 def test_registered_and_default_make_works():
     env = gym.make("GizmoPlacement-v0", image_size=S)
     obs, info = env.reset(seed=0)
-    assert obs["images"].shape[1:] == (S, S, 3) and obs["images"].dtype == np.uint8
+    # defaults: 1 main view, no aux, ortho: N = max(2 + 0 + 3, 2 + 6) = 8, five images in the default mode
+    assert obs["images"].shape == (8, S, S, 3) and obs["images"].dtype == np.uint8
+    assert obs["image_valid"].tolist() == [1] * 5 + [0] * 3 and not obs["images"][5:].any()
+    assert info["turns_left"] == 12 and env.unwrapped.invalid_action == "terminate"
     assert env.observation_space.contains(obs)
     env.close()
 
@@ -55,8 +72,10 @@ def test_info_contract(tasks):
     assert info["action"] == {"name": None, "valid": True, "reason": None, "parsed": None}
     assert np.asarray(info["pose"]["rotation"]).shape == (3, 3)
     obs, r, term, trunc, info = env.step("not an action")
-    assert type(info["action"]["valid"]) is bool and info["action"]["valid"] is False and info["action"]["reason"]
+    assert type(info["action"]["valid"]) is bool and info["action"]["valid"] is False
+    assert info["action"]["reason"].startswith("no action tag found") and info["action"]["name"] is None
     assert type(term) is bool and type(trunc) is bool and type(r) is float
+    assert term is True and trunc is False and r == 0.0 and info["turn"] == 1 and info["turns_left"] == 11
     env.close()
 
 
@@ -100,6 +119,34 @@ def test_wrong_actions_score_lower_and_invalid_scores_zero(tasks):
     env.close()
 
 
+def test_truncation_gets_no_stop_bonus(tasks):
+    # the exact target is GIoU and rotation level 3: 8/8 when the budget runs out, 9/8 with a stop
+    env = make(tasks, max_turns=1)
+    obs, info = env.reset(seed=0, options={"task": tasks[0]})
+    obs, r, term, trunc, info = env.step(exact_actions(info["pose"], env.unwrapped.task.target))
+    assert trunc and not term and info["levels"] == {"giou": 3, "rotation": 3} and r == 1.0
+    env.close()
+    env = make(tasks, max_turns=2)
+    obs, info = env.reset(seed=0, options={"task": tasks[0]})
+    env.step(exact_actions(info["pose"], env.unwrapped.task.target))
+    obs, r, term, trunc, info = env.step("<stop>{}</stop>")
+    assert term and not trunc and r == MAX_REWARD == 9 / 8
+    env.close()
+    # the expert's own actions (several turns), replayed without its final stop: truncated at the target
+    for task in tasks:
+        env = make(tasks, max_turns=12)
+        obs, info = env.reset(seed=0, options={"task": task})
+        texts = expert_episode(env, info)[5]
+        env.close()
+        assert texts[-1] == "<stop>{}</stop>" and len(texts) >= 3
+        env = make(tasks, max_turns=len(texts) - 1)
+        env.reset(seed=0, options={"task": task})
+        for t in texts[:-1]:
+            obs, r, term, trunc, info = env.step(t)
+        assert trunc and not term and info["levels"] == {"giou": 3, "rotation": 3} and r == 1.0
+        env.close()
+
+
 def test_reject_policy_keeps_state_and_reports_reason(tasks):
     env = make(tasks, invalid_action="reject", max_turns=3)
     obs, info = env.reset(seed=0, options={"task": tasks[0]})
@@ -111,6 +158,41 @@ def test_reject_policy_keeps_state_and_reports_reason(tasks):
     obs, r, term, trunc, info = env.step('<update_pose>{"translate":{"x":0.01}}</update_pose>')
     assert trunc and not term and info["turn"] == 3 and info["turns_left"] == 0
     env.close()
+
+
+@pytest.mark.parametrize("mode", ["terminate", "reject"])
+def test_an_episode_with_an_invalid_action_scores_zero_in_both_modes(tasks, mode):
+    bad = '<update_pose>{"rotate":{"z":500}}</update_pose>'
+    for task in tasks:
+        env = make(tasks, invalid_action=mode)
+        # control: the expert alone reaches the target and stops with the maximum
+        obs, info = env.reset(seed=0, options={"task": task})
+        assert expert_episode(env, info)[1] == MAX_REWARD
+        obs, info = env.reset(seed=0, options={"task": task})
+        if mode == "terminate":  # from the exact target, so only the invalid action makes it 0
+            env.step(exact_actions(info["pose"], task.target))
+        obs, r, term, trunc, info = env.step(bad)
+        reason = info["action"]["reason"]
+        assert r == 0.0 and not info["action"]["valid"] and reason == "rotate.z=500 is outside [-180, 180]"
+        if mode == "terminate":
+            assert term and not trunc and info["levels"] == {"giou": 3, "rotation": 3}
+            with pytest.raises(RuntimeError):
+                env.step("<stop>{}</stop>")
+        else:  # the episode goes on with the reason in the prompt; the expert's exact fix and stop score 0
+            assert not term and not trunc and f"Your last action was rejected: {reason}" in obs["prompt"]
+            obs, r, term, trunc, info = env.step(exact_actions(info["pose"], task.target))
+            assert r == 0.0 and not term and "rejected" not in obs["prompt"]
+            obs, r, term, trunc, info, texts = expert_episode(env, info)
+            assert term and not trunc and texts[-1] == "<stop>{}</stop>" and info["action"]["valid"]
+            assert info["levels"] == {"giou": 3, "rotation": 3} and r == 0.0
+        env.close()
+    if mode == "reject":  # truncated at the target after a rejection: 0 too (without it: 8/8, tested above)
+        env = make(tasks, invalid_action=mode, max_turns=2)
+        obs, info = env.reset(seed=0, options={"task": tasks[0]})
+        env.step(bad)
+        obs, r, term, trunc, info = env.step(exact_actions(info["pose"], tasks[0].target))
+        assert trunc and info["levels"] == {"giou": 3, "rotation": 3} and r == 0.0
+        env.close()
 
 
 def test_switch_obs_changes_only_the_next_observation(tasks):
@@ -135,6 +217,57 @@ def test_truncation_at_max_turns(tasks):
         env.step("<stop>{}</stop>")
 
 
+def _letterbox(rgb, size):
+    """The capture resized into ``size x size`` keeping its aspect, centred on black (docs/observation.md)."""
+    from PIL import Image
+
+    h, w = rgb.shape[:2]
+    nw, nh = round(w * size / max(h, w)), round(h * size / max(h, w))
+    out = np.zeros((size, size, 3), np.uint8)
+    y0, x0 = (size - nh) // 2, (size - nw) // 2
+    out[y0:y0 + nh, x0:x0 + nw] = np.asarray(Image.fromarray(rgb).resize((nw, nh), Image.BILINEAR))
+    return out
+
+
+@pytest.mark.parametrize("num_views,aux_views", [(2, 2), (4, 0)])
+def test_multi_view_observation_layout(tasks, num_views, aux_views):
+    small = 64
+    env = GizmoPlacementEnv(tasks=tasks, image_size=small, num_views=num_views, aux_views=aux_views)
+    n_default, n_switch = 2 * num_views + aux_views + 3, 2 * num_views + 6  # docs/env.md
+    n = max(n_default, n_switch)
+    assert env.observation_space["images"].shape == (n, small, small, 3)
+    task = tasks[0]
+    assert len(task.frames) >= num_views + aux_views
+    obs0, info0 = env.reset(seed=0, options={"task": task})
+    pairs = [c for k in range(num_views) for c in (f"main {k}: input", f"main {k}: render")]
+    aux = [f"aux {k}: render" for k in range(num_views, num_views + aux_views)]
+    caps = info0["captions"]
+    assert caps[: len(pairs) + len(aux)] == pairs + aux
+    assert [c.split(" |")[0] for c in caps[len(pairs) + len(aux):]] == ["ortho +x", "ortho +y", "ortho +z"]
+    assert obs0["image_valid"].tolist() == [1] * n_default + [0] * (n - n_default)
+    assert env.observation_space.contains(obs0)
+    assert all(f"{i + 1}. {c}" in obs0["prompt"] for i, c in enumerate(caps))
+    imgs = observation_images(obs0)
+    assert len(imgs) == n_default
+    assert all(not np.array_equal(imgs[i], imgs[j]) for i in range(len(imgs)) for j in range(i))  # all views differ
+    # main view k's input is capture frame k (below the caption band), not any other frame
+    for k in range(num_views):
+        diffs = [np.abs(imgs[2 * k][small // 2:].astype(int) - _letterbox(f.rgb, small)[small // 2:]).mean() for f in task.frames]
+        assert diffs[k] < 1.0 and min(d for j, d in enumerate(diffs) if j != k) > 5.0, diffs
+    obs1, r, term, trunc, info1 = env.step("<switch_obs>permute_axis</switch_obs>")
+    assert obs1["image_valid"].sum() == n_switch and env.observation_space.contains(obs1)
+    assert info1["captions"][: len(pairs)] == pairs
+    assert [c.split(" |")[0] for c in info1["captions"][len(pairs):]] == [f"asset {a}" for a in ("+x", "-x", "+y", "-y", "+z", "-z")]
+    # the conversation builder gets one image part per image, in order
+    conv = build_conversation([obs0, obs1], ["<switch_obs>permute_axis</switch_obs>"], as_pil=False)
+    users = [m for m in conv["messages"] if m["role"] == "user"]
+    assert [sum(p["type"] == "image" for p in m["content"]) for m in users] == [n_default, n_switch]
+    want = imgs + observation_images(obs1)
+    assert len(conv["images"]) == len(want) and all(np.array_equal(a, b) for a, b in zip(conv["images"], want))
+    check_env(env, skip_render_check=True)
+    env.close()
+
+
 def test_seeded_determinism(tasks):
     acts = ['<update_pose>{"rotate":{"z":3}}</update_pose>', "<switch_obs>permute_axis</switch_obs>", '<permute_axis>{"x":"-y","z":"z"}</permute_axis>', "<stop>{}</stop>"]
 
@@ -151,22 +284,58 @@ def test_seeded_determinism(tasks):
             ox, oy = x[0], y[0]
             assert np.array_equal(ox["images"], oy["images"]) and ox["prompt"] == oy["prompt"]
             assert json.dumps(x[1:], sort_keys=True, default=str) == json.dumps(y[1:], sort_keys=True, default=str)
+    # the seed matters: another seed re-draws another boxer x0
+    env = make(tasks, initializer="boxer")
+    p123 = env.reset(seed=123, options={"task": 0})[1]["pose"]
+    p124 = env.reset(seed=124, options={"task": 0})[1]["pose"]
+    assert p123 != p124 and env.reset(seed=123, options={"task": 0})[1]["pose"] == p123
+    env.close()
 
 
 @pytest.mark.parametrize("init", ["random", "boxer", "any6d", "sam3d"])
 def test_initializers_redraw_x0(tasks, init):
-    env = make(tasks, initializer=init)
-    obs, info = env.reset(seed=4)
-    assert env.unwrapped.task.initializer == init
-    assert info["metrics"]["rotation_error_deg"] >= 0
+    from gizmo_gym.metrics import rotation_error_deg
+    from gizmo_gym.pose import AXIS_PERMUTATIONS, permutation_matrix
+    from gizmo_gym.tasks.initializers import observed_target_points
+
+    # the stored x0 is labelled with another initializer, so the env must re-draw it
+    src = [t.with_initial(t.initial, "sam3d" if init != "sam3d" else "random") for t in tasks]
+    env = make(src, initializer=init)
+    x0 = {}
+    for seed in (4, 5):
+        obs, info = env.reset(seed=seed, options={"task": 0})
+        u = env.unwrapped
+        assert u.task.initializer == info["initializer"] == init and u.task.target is src[0].target
+        assert info["pose"] == u.task.initial.to_dict() != src[0].initial.to_dict()
+        x0[seed] = u.task.initial
+    assert env.reset(seed=4, options={"task": 0})[1]["pose"] == x0[4].to_dict()  # same seed, same x0
     env.close()
+    x, t = x0[4], src[0].target
+    log_s = np.abs(np.log(x.size / t.size))
+    if init == "any6d":  # no randomness: the centroid of the observed target points, for every seed
+        assert np.allclose(x.center, observed_target_points(src[0]).mean(0)) and x0[5].to_dict() == x.to_dict()
+        return
+    assert x0[5].to_dict() != x.to_dict()
+    if init == "random":  # offset within ±0.5 target sizes per local axis, |log size factor| <= 0.4
+        assert np.all(np.abs(t.rotation.T @ (x.center - t.center) / t.size) <= 0.5 + 1e-9) and np.all(log_s <= 0.4 + 1e-9)
+    elif init == "sam3d":  # small residuals (5 standard deviations)
+        assert rotation_error_deg(x.rotation, t.rotation) < 30 and np.all(log_s < 0.25)
+    else:  # boxer: one of the 24 axis re-labellings away from a small rotation, sizes on the local axes
+        near = min(rotation_error_deg(x.rotation, t.rotation @ permutation_matrix(a, b)) for a, b in AXIS_PERMUTATIONS)
+        assert near < 25 and np.all(log_s < 0.4)
 
 
 def test_render_rgb_array_composite(tasks):
     env = make(tasks, render_mode="rgb_array")
-    env.reset(seed=0)
+    obs, info = env.reset(seed=0)
     img = env.render()
-    assert img.dtype == np.uint8 and img.shape[2] == 3 and img.shape[0] >= S and img.shape[1] >= 4 * S
+    # five images, four per row: two rows, the three empty tiles of the second row filled with 32
+    assert img.dtype == np.uint8 and img.shape == (2 * S, 4 * S, 3)
+    for i in range(5):
+        r, c = divmod(i, 4)
+        assert np.array_equal(img[r * S:(r + 1) * S, c * S:(c + 1) * S], obs["images"][i])
+    assert (img[S:, S:] == 32).all()
+    env.close()
 
 
 def test_exclude_symmetric(tasks):
@@ -178,7 +347,14 @@ def test_exclude_symmetric(tasks):
     for s in range(6):
         env.reset(seed=s)
         assert not env.unwrapped.task.symmetry
-    assert sym or asym
+    env.close()
+    env = make(tasks)  # the same seeds do draw the symmetric task without the flag
+    drawn = []
+    for s in range(6):
+        env.reset(seed=s)
+        drawn.append(bool(env.unwrapped.task.symmetry))
+    assert sym and any(drawn)
+    env.close()
 
 
 @pytest.mark.slow

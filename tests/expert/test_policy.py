@@ -1,12 +1,13 @@
 """The privileged expert and DART injection on the pose alone (no rendering): fast, many episodes."""
 
 import collections
+import zlib
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from expert.inject import PERMUTATION_ERRORS, UPDATE_ERRORS, InjectingExpert, corrupt_update, simulate_expert
+from expert.inject import PERMUTATION_ERRORS, UPDATE_ERRORS, InjectingExpert, InjectionConfig, corrupt_update, simulate_expert
 from expert.policy import PRECISION, ExpertPolicy, nearest_symmetric_target
 from gizmo_gym.actions import UpdatePose, apply_action, parse_action
 from gizmo_gym.metrics import add_sb, box_giou_3d, diameter, rotation_error_deg
@@ -52,7 +53,7 @@ def success(x, target):
 
 @pytest.mark.parametrize("init", INITIALIZERS)
 def test_clean_expert_reaches_target_from_every_initializer(init):
-    rng = np.random.default_rng(hash(init) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(init.encode()))  # fixed per initializer (hash() varies per process)
     ok, lengths, names = 0, collections.Counter(), collections.Counter()
     n = 500
     for i in range(n):
@@ -109,11 +110,37 @@ def test_symmetric_target_nearest_to_current_pose():
     assert stopped and box_giou_3d(x, tgt) > 0.97 and rotation_error_deg(x.rotation, tgt.rotation, cont) < 0.05
 
 
+def _fields(a):
+    return {f: dict(getattr(a, f) or {}) for f in ("rotate", "translate", "scale")}
+
+
 @pytest.mark.parametrize("kind", UPDATE_ERRORS)
-def test_corruptions_change_the_action(kind):
-    clean = UpdatePose(rotate={"z": 10.0, "x": -4.0}, translate={"x": 0.2})
-    bad = corrupt_update(clean, kind, np.random.default_rng(0))
-    assert bad != clean
+def test_corruptions_change_the_action_as_named(kind):
+    clean = UpdatePose(rotate={"z": 10.0, "x": -4.0, "y": 3.0}, translate={"x": 0.2})
+    c = _fields(clean)
+    for seed in range(20):
+        b = _fields(corrupt_update(clean, kind, np.random.default_rng(seed)))
+        if kind in ("under_correction", "overshoot"):  # every value scaled by its own factor in the range
+            lo, hi = (0.2, 0.7) if kind == "under_correction" else (1.4, 2.2)
+            assert {f: set(d) for f, d in b.items()} == {f: set(d) for f, d in c.items()}
+            assert all(lo <= b[f][k] / v <= hi for f, d in c.items() for k, v in d.items())
+        elif kind == "sign_flip":  # exactly one value negated
+            flips = [(f, k) for f, d in c.items() for k, v in d.items() if b[f][k] == -v]
+            keeps = [(f, k) for f, d in c.items() for k, v in d.items() if b[f][k] == v]
+            assert len(flips) == 1 and len(keeps) == 3 and {f: set(d) for f, d in b.items()} == {f: set(d) for f, d in c.items()}
+        elif kind == "wrong_axis":  # one value moved to another axis of the same field
+            changed = [f for f in c if b[f] != c[f]]
+            assert len(changed) == 1
+            f = changed[0]
+            assert set(b[f]) != set(c[f]) and sum(b[f].values()) == pytest.approx(sum(c[f].values()))
+        else:  # swapped_fields: translate and scale trade places
+            assert b == {"rotate": c["rotate"], "translate": {}, "scale": c["translate"]}
+    if kind == "swapped_fields":
+        both = UpdatePose(rotate={"z": 4.0}, translate={"x": 0.2}, scale={"y": -0.1})
+        assert corrupt_update(both, kind, np.random.default_rng(0)) == UpdatePose(rotate={"z": 4.0}, translate={"y": -0.1}, scale={"x": 0.2})
+        # a pure rotation's angles / 90 land in the translation
+        rot = UpdatePose(rotate={"z": 90.0, "x": -45.0})
+        assert corrupt_update(rot, kind, np.random.default_rng(0)) == UpdatePose(translate={"x": 1.0, "y": -0.5})
 
 
 def test_injection_keeps_only_recoverable_errors_and_spreads_kinds():
@@ -137,4 +164,38 @@ def test_simulate_expert_detects_an_unrecoverable_budget():
     tgt = PoseState(center=[0, 0, 0], rotation=np.eye(3), size=[1, 1, 1])
     far = PoseState(center=[0.3, 0.1, 0], rotation=Rotation.from_euler("y", 40, degrees=True).as_matrix(), size=[1.2, 1, 1])
     assert simulate_expert(far, tgt, 6, None, seed=0)[0]
-    assert not simulate_expert(far, tgt, 1, None, seed=0)[0]
+    # two turns suffice (one full update with 2 turns left, then stop); one does not
+    ok, final, turns = simulate_expert(far, tgt, 2, None, seed=0)
+    assert ok and turns == 2 and success(final, tgt)
+    ok, final, turns = simulate_expert(far, tgt, 1, None, seed=0)
+    assert not ok and turns == 1 and not success(final, far) and success(final, tgt)
+
+
+# A pose a single update_pose can fix (no permutation needed): the gate decides alone when
+# min_turns_left = 1 and every eligible turn tries an injection.
+GATE_TARGET = PoseState(center=[0, 0, 1], rotation=np.eye(3), size=[0.3, 0.2, 0.1])
+GATE_START = PoseState(center=[0.05, -0.02, 1.03], rotation=Rotation.from_euler("zxy", [20, -8, 12], degrees=True).as_matrix(),
+                       size=[0.33, 0.18, 0.1])
+GATE_CONFIG = InjectionConfig(prob=1.0, min_turns_left=1)
+
+
+def test_injection_gate_drops_errors_the_budget_cannot_repair():
+    # 2 turns left: after an injected turn only 1 is left, and the clean expert needs an update and a
+    # stop: no candidate is recoverable, so every seed acts clean (a clean full correction)
+    for seed in range(20):
+        pol = InjectingExpert(seed=seed, config=GATE_CONFIG)
+        text, injected, log = pol.act(GATE_START, GATE_TARGET, 2)
+        assert not injected and log is None and pol.n_injected == 0
+        assert success(apply_action(GATE_START, parse_action(text)), GATE_TARGET)
+
+
+def test_injection_gate_keeps_errors_the_budget_can_repair():
+    # 3 turns left: injected error, full correction, stop fits; every seed injects and recovers in budget
+    kinds = set()
+    for seed in range(20):
+        pol = InjectingExpert(seed=seed, config=GATE_CONFIG)
+        x, names, injected, stopped = run(pol, GATE_START, GATE_TARGET, max_turns=3)
+        assert injected == [True, False, False] and names == ["update_pose", "update_pose", "stop"]
+        assert stopped and success(x, GATE_TARGET)
+        kinds.update(k for k, n in pol.kind_counts.items() if n)
+    assert kinds == set(UPDATE_ERRORS)

@@ -109,7 +109,7 @@ def test_wrong_dtype_shape_and_bad_pose_rejected_on_load(tmp_path, small_task):
         "object_points.npy": (npy(np.full((3, 3), np.nan, np.float32)), "object_points: contains non-finite"),
     }
     for member, (data, msg) in cases.items():
-        out = tmp_path / f"x{abs(hash(member))}.task.npz"
+        out = tmp_path / f"x{list(cases).index(member)}.task.npz"
         _rewrite(p, out, replace={member: data})
         with pytest.raises(TaskError, match=msg):
             load_task(out)
