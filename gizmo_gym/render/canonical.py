@@ -31,14 +31,35 @@ import numpy as np
 
 from gizmo_gym.errors import RenderError
 from gizmo_gym.pose import AXIS_VECTORS
+from gizmo_gym.render.camera import OrthoCamera
 
-__all__ = ["ORTHO_UP", "signed_axis", "ortho_frame", "canonical_resolution", "CanonicalView", "composite_view"]
+__all__ = [
+    "ORTHO_UP",
+    "signed_axis",
+    "ortho_frame",
+    "ortho_view_camera",
+    "canonical_resolution",
+    "canonical_camera",
+    "CanonicalView",
+    "composite_view",
+]
 
 #: Signed view axis -> the local axis shown as image "up" in that orthographic view.
 ORTHO_UP = {"+x": "z", "-x": "z", "+y": "z", "-y": "z", "+z": "y", "-z": "y"}
 #: G-buffer texels per output pixel along the larger visible box side: with nearest-texel resampling a
 #: silhouette then lands within a quarter pixel of where a direct GL render puts it.
 TEXELS_PER_PIXEL = 2.0
+#: Half side (canonical units) of the square a canonical G-buffer covers: the unit box plus 1 % per
+#: side, so the silhouette never touches the G-buffer's border.
+CANONICAL_HALF_WIDTH = 0.51
+#: Largest canonical G-buffer side (texels): bounds the texture size and the memory (14 bytes per
+#: texel and axis) at very large image sizes.
+MAX_CANONICAL_RESOLUTION = 4096
+#: Distance (canonical units) between a canonical G-buffer camera and the unit box's bounding sphere.
+CANONICAL_CAMERA_CLEARANCE = 0.1
+#: Gap (m) between an orthographic view's camera and the box's bounding sphere grown by the cloud crop
+#: margin: the near plane (0.01 m) never clips the cropped cloud.
+ORTHO_CAMERA_CLEARANCE_M = 0.05
 
 
 def signed_axis(axis: str) -> str:
@@ -70,6 +91,27 @@ def ortho_frame(axis: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return _FRAMES[signed_axis(axis)]
 
 
+def ortho_view_camera(state, axis: str, image_size: int, ortho_margin: float, crop_margin: float) -> OrthoCamera:
+    """The camera of orthographic view ``axis`` of the box ``state`` (a :class:`~gizmo_gym.pose.PoseState`).
+
+    It sits on the box's local ``axis`` outside the cloud crop (the box grown by ``crop_margin *
+    max(size)``) and looks back along it; image right and up as in :func:`ortho_frame`; the larger
+    visible box side plus ``ortho_margin`` of it on each side fills the ``image_size`` square.
+    """
+    e, up, right_local = ortho_frame(axis)
+    r = state.rotation
+    fwd, down, right = -(r @ e), -(r @ up), r @ right_local
+    size = state.size
+    visible = [size[i] for i in range(3) if e[i] == 0]
+    half = 0.5 * max(visible) * (1.0 + 2.0 * ortho_margin)
+    pad = crop_margin * float(size.max())
+    dist = 0.5 * float(np.linalg.norm(size)) + pad + ORTHO_CAMERA_CLEARANCE_M
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2] = right, down, fwd
+    pose[:3, 3] = state.center + (r @ e) * dist
+    return OrthoCamera(pose, half, image_size, image_size, near=0.01, far=2.0 * dist + 1.0)
+
+
 def canonical_resolution(image_size: int, ortho_margin: float, half_width: float) -> int:
     """Side (texels) of a canonical G-buffer: >= 2 texels per output pixel along the larger visible axis.
 
@@ -79,6 +121,19 @@ def canonical_resolution(image_size: int, ortho_margin: float, half_width: float
     return int(np.ceil(TEXELS_PER_PIXEL * image_size * 2.0 * half_width / (1.0 + 2.0 * ortho_margin)))
 
 
+def canonical_camera(axis: str, resolution: int) -> tuple[OrthoCamera, float]:
+    """The camera of the canonical G-buffer of view ``axis``, and its distance from the box centre.
+
+    It looks at the unit box along ``-e`` (``e`` the view's local axis) with the view's image right and
+    up, and covers ``2 * CANONICAL_HALF_WIDTH`` units on ``resolution`` texels a side.
+    """
+    e, up, right = ortho_frame(axis)
+    dist = 0.5 * np.sqrt(3.0) + CANONICAL_CAMERA_CLEARANCE
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, -up, -e, e * dist
+    return OrthoCamera(pose, CANONICAL_HALF_WIDTH, resolution, resolution, near=0.01, far=2.0 * dist + 1.0), dist
+
+
 @dataclass
 class CanonicalView:
     """The asset seen along one signed local axis at unit size (rows top-down, image convention).
@@ -86,7 +141,8 @@ class CanonicalView:
     Attributes:
         axis: signed view axis, e.g. ``"+x"``.
         color: (R, R, 4) uint8 asset colour, alpha 255 where the asset covers the texel, 0 elsewhere.
-        normal: (R, R, 3) float32 unit face normal in the canonical camera frame, facing the camera.
+        normal: (R, R, 3) int16 face normal in the canonical camera frame, facing the camera, times
+            32767 (the composite renormalises, so the scale drops out).
         height: (R, R) float32 canonical coordinate of the surface along the axis towards the camera.
         half_width: half side of the square the G-buffer covers (canonical units, centred on the box).
     """
@@ -100,6 +156,14 @@ class CanonicalView:
     @property
     def resolution(self) -> int:
         return self.color.shape[0]
+
+    @classmethod
+    def from_gbuffer(cls, axis: str, color: np.ndarray, geom: np.ndarray, dist: float) -> "CanonicalView":
+        """From the G-buffer render of :func:`canonical_camera` (rows top-down): ``color`` (R, R, 4)
+        uint8 and ``geom`` (R, R, 4) float32 = (unit face normal, camera z), at camera distance ``dist``."""
+        normal = np.rint(np.clip(geom[..., :3], -1.0, 1.0) * 32767.0).astype(np.int16)
+        height = np.where(color[..., 3] > 0, dist - geom[..., 3], 0.0).astype(np.float32)
+        return cls(axis, np.ascontiguousarray(color), normal, height, CANONICAL_HALF_WIDTH)
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")

@@ -92,6 +92,55 @@ def _read(tex, components: int, dtype: str, np_dtype) -> np.ndarray:
     return np.frombuffer(tex.read(), dtype=np_dtype).reshape(h, w, components)[::-1]
 
 
+def _light_in_camera(camera, light_dir) -> np.ndarray:
+    """The unit direction towards the light in the camera frame (the default headlight for None)."""
+    if light_dir is None:
+        return DEFAULT_LIGHT_CAM
+    l = np.asarray(light_dir, dtype=np.float64).reshape(-1)
+    if l.shape != (3,) or not np.isfinite(l).all() or np.linalg.norm(l) < 1e-12:
+        raise RenderError(f"light_dir must be a non-zero finite 3-vector, got {l.tolist()}")
+    return camera.world_to_cam[:3, :3] @ (l / np.linalg.norm(l))
+
+
+def _packed_meshes(meshes) -> tuple[np.ndarray, np.ndarray]:
+    """All meshes in one vertex array (position, colour, mesh id: (N, 7) float32) and one (M, 3) int32 index array."""
+    parts, faces, offset = [np.zeros((0, 7), np.float32)], [np.zeros((0, 3), np.int32)], 0
+    for i, mesh in enumerate(meshes):
+        if not isinstance(mesh, MeshInstance):
+            raise RenderError(f"meshes[{i}] must be a MeshInstance, got {type(mesh).__name__}")
+        v, f, c = mesh.checked()
+        ids = np.full((len(v), 1), float(i), dtype=np.float32)
+        parts.append(np.hstack([v, c, ids]))
+        faces.append(f + offset)
+        offset += len(v)
+    return np.ascontiguousarray(np.vstack(parts), dtype=np.float32), np.ascontiguousarray(np.vstack(faces), dtype=np.int32)
+
+
+def _draw_meshes(vertices: np.ndarray, faces: np.ndarray, camera, light_cam, ambient: float) -> None:
+    """Draw the packed meshes into the bound framebuffer (depth-tested, no culling, no blending)."""
+    import moderngl
+
+    ctx, prog = get_context(), program("mesh")
+    vbo = ctx.buffer(vertices.tobytes())
+    ibo = ctx.buffer(faces.tobytes())
+    vao = ctx.vertex_array(prog, [(vbo, "3f 3f 1f", "in_pos", "in_color", "in_id")], index_buffer=ibo, index_element_size=4)
+    try:
+        prog["u_mvp"].write(camera.gl_view_projection().T.astype("f4").tobytes())
+        prog["u_mv"].write(camera.world_to_cam.T.astype("f4").tobytes())
+        prog["u_light_cam"].value = tuple(float(x) for x in light_cam)
+        prog["u_ambient"].value = ambient
+        prog["u_ortho"].value = isinstance(camera, OrthoCamera)
+        prog["u_use_layer"].value = False
+        ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.depth_func = "<"
+        vao.render(moderngl.TRIANGLES)
+    finally:
+        vao.release()
+        vbo.release()
+        ibo.release()
+
+
 def render_rgbd(
     meshes: list[MeshInstance],
     camera: Camera | OrthoCamera,
@@ -131,52 +180,16 @@ def render_rgbd(
     bg = np.asarray(background, dtype=np.float64).reshape(-1)
     if bg.shape != (3,) or (bg < 0).any() or (bg > 255).any():
         raise RenderError(f"background must be 3 values in [0, 255], got {bg.tolist()}")
-    if light_dir is None:
-        light_cam = DEFAULT_LIGHT_CAM
-    else:
-        l = np.asarray(light_dir, dtype=np.float64).reshape(-1)
-        if l.shape != (3,) or not np.isfinite(l).all() or np.linalg.norm(l) < 1e-12:
-            raise RenderError(f"light_dir must be a non-zero finite 3-vector, got {l.tolist()}")
-        light_cam = camera.world_to_cam[:3, :3] @ (l / np.linalg.norm(l))
+    light_cam = _light_in_camera(camera, light_dir)
+    vertices, faces = _packed_meshes(meshes)
 
-    parts, faces, offset = [], [], 0
-    for i, mesh in enumerate(meshes):
-        if not isinstance(mesh, MeshInstance):
-            raise RenderError(f"meshes[{i}] must be a MeshInstance, got {type(mesh).__name__}")
-        v, f, c = mesh.checked()
-        ids = np.full((len(v), 1), float(i), dtype=np.float32)
-        parts.append(np.hstack([v, c, ids]))
-        faces.append(f + offset)
-        offset += len(v)
-
-    ctx = get_context()
     w, h = camera.width, camera.height
     fbo = _mrt_framebuffer(w, h)
     fbo.use()
     fbo.viewport = (0, 0, w, h)
     fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-    if offset and sum(len(f) for f in faces):
-        import moderngl
-
-        prog = program("mesh")
-        vbo = ctx.buffer(np.ascontiguousarray(np.vstack(parts), dtype=np.float32).tobytes())
-        ibo = ctx.buffer(np.ascontiguousarray(np.vstack(faces), dtype=np.int32).tobytes())
-        vao = ctx.vertex_array(prog, [(vbo, "3f 3f 1f", "in_pos", "in_color", "in_id")], index_buffer=ibo, index_element_size=4)
-        try:
-            prog["u_mvp"].write(camera.gl_view_projection().T.astype("f4").tobytes())
-            prog["u_mv"].write(camera.world_to_cam.T.astype("f4").tobytes())
-            prog["u_light_cam"].value = tuple(float(x) for x in light_cam)
-            prog["u_ambient"].value = float(ambient)
-            prog["u_ortho"].value = isinstance(camera, OrthoCamera)
-            prog["u_use_layer"].value = False
-            ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
-            ctx.enable(moderngl.DEPTH_TEST)
-            ctx.depth_func = "<"
-            vao.render(moderngl.TRIANGLES)
-        finally:
-            vao.release()
-            vbo.release()
-            ibo.release()
+    if len(vertices) and len(faces):
+        _draw_meshes(vertices, faces, camera, light_cam, float(ambient))
     color_t, z_t, id_t = fbo.color_attachments
     rgb = np.ascontiguousarray(_read(color_t, 4, "u1", np.uint8)[:, :, :3])
     depth = np.ascontiguousarray(_read(z_t, 1, "f4", np.float32)[:, :, 0])
