@@ -1,12 +1,14 @@
 """Benchmark and figures of the task package.
 
-    python benchmarks/tasks.py timing [--repeats 5]        # per-task cost: scene build vs cached scene
+    python benchmarks/tasks.py timing [--repeats 5]        # per-task cost against baselines of the same run
     python benchmarks/tasks.py generate --num 1000 --workers 2 --config configs/tasks/mixed.yaml
     python benchmarks/tasks.py figures --out docs/img/tasks  # example captures for docs/tasks.md
 
-``timing`` interleaves the two measurements (a fresh scene, then a task from the cached scene) in one
-process and prints medians, since the machine is noisy. ``generate`` runs the CLI into a temporary folder
-and reports wall time and disk use.
+``timing`` measures, interleaved in one process (the machine is noisy), a task whose scene is new, a task
+of the cached scene, and two baselines: rendering one capture frame of a scene (``render_rgbd`` at the
+config's resolution) and reading one saved task back (``load_task``). It prints the medians and the
+ratios of the task costs to the baselines, which carry over between machines better than seconds do.
+``generate`` runs the CLI into a temporary folder and reports wall time and disk use.
 """
 
 from __future__ import annotations
@@ -25,22 +27,43 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def timing(repeats: int) -> None:
+    from gizmo_gym.render import Camera, MeshInstance, render_rgbd
     from gizmo_gym.tasks import generate as g
+    from gizmo_gym.tasks.format import load_task, save_task
 
     cfg = g.default_config()
-    g.generate_task(cfg, 0)  # context, meshes
-    fresh, cached = [], []
-    for r in range(1, repeats + 1):
-        seed = r * cfg.targets_per_scene
+    first = g.generate_task(cfg, 0)  # context, meshes
+    scene = g.generate_scene(cfg, 0)
+    lay = scene.layout
+    meshes = [MeshInstance(o.world_vertices(), o.canonical.faces, o.colors) for o in lay.objects]
+    meshes += [MeshInstance(m.vertices, m.faces, c) for m, c in lay.static]
+    cam = Camera(scene.K, scene.poses[0], cfg.width, cfg.height, near=0.05, far=20.0)
+    fresh, cached, render, load = [], [], [], []
+
+    def clock(fn, out):
         t0 = time.perf_counter()
-        g.generate_task(cfg, seed)
-        fresh.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        g.generate_task(cfg, seed + 1)
-        cached.append(time.perf_counter() - t0)
-    per_task = (statistics.median(fresh) + (cfg.targets_per_scene - 1) * statistics.median(cached)) / cfg.targets_per_scene
-    print(f"default_config: new scene {statistics.median(fresh):.3f} s, cached scene {statistics.median(cached):.4f} s "
-          f"(medians of {repeats}); amortised {per_task:.3f} s/task at {cfg.targets_per_scene} targets per scene")
+        fn()
+        out.append(time.perf_counter() - t0)
+
+    with tempfile.TemporaryDirectory() as d:
+        path = save_task(first, Path(d) / f"{first.task_id}.task.npz")
+        for r in range(1, repeats + 1):
+            seed = r * cfg.targets_per_scene  # the first task of scene r: builds it
+            clock(lambda: g.generate_task(cfg, seed), fresh)
+            clock(lambda: g.generate_task(cfg, seed + 1), cached)
+            clock(lambda: render_rgbd(meshes, cam, light_dir=lay.light_dir, ambient=lay.ambient), render)
+            clock(lambda: load_task(path), load)
+    m = {k: statistics.median(v) for k, v in (("fresh", fresh), ("cached", cached), ("render", render), ("load", load))}
+    per_task = (m["fresh"] + (cfg.targets_per_scene - 1) * m["cached"]) / cfg.targets_per_scene
+    print(f"default_config ({cfg.num_frames} frames of {cfg.width}x{cfg.height}, {cfg.targets_per_scene} targets per "
+          f"scene), medians of {repeats}:")
+    print(f"  baselines: render one frame {m['render']:.4f} s, load_task {m['load']:.4f} s")
+    print(f"  task with a new scene   {m['fresh']:.3f} s = {m['fresh'] / m['render']:.1f} x render, "
+          f"{m['fresh'] / m['load']:.1f} x load")
+    print(f"  task of a cached scene  {m['cached']:.4f} s = {m['cached'] / m['render']:.2f} x render, "
+          f"{m['cached'] / m['load']:.2f} x load ({m['cached'] / m['fresh']:.3f} x a new scene)")
+    print(f"  amortised               {per_task:.3f} s/task = {per_task / m['render']:.1f} x render, "
+          f"{per_task / m['load']:.1f} x load")
 
 
 def generate(num: int, workers: int, config: str) -> None:

@@ -4,8 +4,13 @@ For each similarity threshold: the number of keyframes Eq. 1 keeps and the time 
 (fraction of all frames' sampled points covisible with a keyframe) and worst-frame coverage of that
 set and of uniform sampling with the same count; and the smallest uniform count that reaches the
 geometry-aware coverage. Coverage is measured on points sampled with a different seed than the ones
-the selection saw (held-out points). Timings are medians of ``--repeats`` runs, with the time to read
-the depth files measured in the same run as a reference.
+the selection saw (held-out points).
+
+Timings are medians of ``--repeats`` runs. The baseline, measured in the same run, is the naive way to
+apply Eq. 1: build the full N x N similarity matrix (``similarity_matrix``, every ordered pair) and run
+the same traversal on it; it gives the same keyframes (checked per row), and ``select / matrix`` is the
+incremental selection's time as a fraction of it. The time to read the depth files is printed as a
+second reference.
 
 Usage::
 
@@ -24,7 +29,7 @@ import numpy as np
 from upstream import keyframes as kf
 from upstream.capture import load_7scenes
 
-__all__ = ["compare", "main"]
+__all__ = ["compare", "traverse", "main"]
 
 
 def _median_time(fn, repeats: int) -> tuple[float, object]:
@@ -36,12 +41,25 @@ def _median_time(fn, repeats: int) -> tuple[float, object]:
     return float(np.median(times)), out
 
 
+def traverse(similarity: np.ndarray, threshold: float) -> list[int]:
+    """The keyframe traversal of Eq. 1 on a precomputed (N, N) similarity matrix (the naive baseline)."""
+    keep = [0]
+    for i in range(1, len(similarity)):
+        if (similarity[i, keep] < threshold).all():
+            keep.append(i)
+    return keep
+
+
 def compare(capture, thresholds, *, delta=kf.DEFAULT_DELTA_M, lam=kf.DEFAULT_LAMBDA, tau=kf.DEFAULT_TAU,
             n_points=kf.DEFAULT_N_POINTS, eval_seed=1, repeats=3) -> list[dict]:
-    """One row per threshold comparing Eq. 1 keyframes with uniform sampling (see module docstring)."""
+    """One row per threshold comparing Eq. 1 keyframes with uniform sampling and the selection time with
+    the full-matrix baseline (see module docstring)."""
     index = kf.CoverageIndex(capture.depths, capture.intrinsics, capture.poses, delta=delta,
                              n_points=n_points, seed=eval_seed)
     n = len(capture)
+    matrix_s, sim = _median_time(lambda: kf.similarity_matrix(capture.depths, capture.intrinsics, capture.poses,
+                                                              delta=delta, lam=lam, tau=tau, n_points=n_points),
+                                 repeats)
     uniform_cov = {}
 
     def uni(k):
@@ -54,12 +72,15 @@ def compare(capture, thresholds, *, delta=kf.DEFAULT_DELTA_M, lam=kf.DEFAULT_LAM
         sec, keys = _median_time(lambda: kf.select_keyframes(capture.depths, capture.intrinsics, capture.poses,
                                                              delta=delta, lam=lam, tau=tau, threshold=thr,
                                                              n_points=n_points), repeats)
+        trav_s, matrix_keys = _median_time(lambda: traverse(sim, thr), repeats)
         geo = index.evaluate(keys)
         same = uni(len(keys))
         need_mean = next((k for k in range(1, n + 1) if uni(k).mean >= geo.mean), None)
         need_worst = next((k for k in range(1, n + 1) if uni(k).worst >= geo.worst), None)
         rows.append({
             "threshold": thr, "n_keyframes": len(keys), "select_s": sec,
+            "matrix_s": matrix_s + trav_s, "select_over_matrix": sec / (matrix_s + trav_s),
+            "same_as_matrix": matrix_keys == keys,
             "geo_coverage": geo.mean, "geo_worst": geo.worst,
             "uniform_coverage": same.mean, "uniform_worst": same.worst,
             "uniform_k_for_coverage": need_mean, "uniform_k_for_worst": need_worst,
@@ -70,11 +91,12 @@ def compare(capture, thresholds, *, delta=kf.DEFAULT_DELTA_M, lam=kf.DEFAULT_LAM
 
 def to_markdown(rows: list[dict]) -> str:
     """The comparison as a markdown table."""
-    head = ("| threshold | keyframes (Eq. 1) | select time (s) | coverage Eq. 1 | coverage uniform | worst Eq. 1 "
-            "| worst uniform | uniform k for same coverage | uniform k for same worst |\n"
-            "|---|---|---|---|---|---|---|---|---|\n")
+    head = ("| threshold | keyframes (Eq. 1) | select time (s) | full matrix (s) | select / matrix | coverage Eq. 1 "
+            "| coverage uniform | worst Eq. 1 | worst uniform | uniform k for same coverage | uniform k for same worst |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|\n")
     lines = [
-        f"| {r['threshold']:.2f} | {r['n_keyframes']} | {r['select_s']:.2f} | {r['geo_coverage']:.4f} | "
+        f"| {r['threshold']:.2f} | {r['n_keyframes']} | {r['select_s']:.2f} | {r['matrix_s']:.2f} | "
+        f"{r['select_over_matrix']:.3f}{'' if r['same_as_matrix'] else ' (keyframes differ!)'} | {r['geo_coverage']:.4f} | "
         f"{r['uniform_coverage']:.4f} | {r['geo_worst']:.4f} | {r['uniform_worst']:.4f} | "
         f"{r['uniform_k_for_coverage']} | {r['uniform_k_for_worst']} |"
         for r in rows
@@ -100,6 +122,9 @@ def main(argv=None) -> int:
     rows = compare(capture, [float(x) for x in args.thresholds.split(",")], delta=args.delta, lam=args.lam,
                    tau=args.tau, n_points=args.n_points, repeats=args.repeats)
     print(to_markdown(rows))
+    for r in rows:
+        print(f"threshold {r['threshold']:.2f}: selection {r['select_s']:.3f} s = {r['select_over_matrix']:.3f} x the "
+              f"full-matrix baseline ({r['matrix_s']:.3f} s), {r['select_s'] / load_s:.3f} x reading the capture")
     if args.out:
         meta = {"frames": len(capture), "depth_hw": list(capture.depths.shape[1:]), "load_s": load_s,
                 "delta": args.delta, "lam": args.lam, "tau": args.tau, "n_points": args.n_points}

@@ -134,6 +134,7 @@ def test_box_corners_order_and_geometry():
 
 
 def test_solve_update_pose_is_the_inverse_of_eq5():
+    checked = 0
     for _ in range(500):
         st, tgt = random_state(RNG), random_state(RNG)
         rot, trans, scale = P.solve_update_pose(st, tgt)
@@ -141,6 +142,8 @@ def test_solve_update_pose_is_the_inverse_of_eq5():
             continue
         out = P.apply_update_pose(st, rot, trans, scale)
         assert out.allclose(tgt, atol=1e-9)
+        checked += 1
+    assert checked >= 150  # about 60% of the random pairs are reachable in one update; the skip cannot hide all
 
 
 def test_pose_state_validation():

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gizmo_gym.actions import apply_action, format_action, parse_action
+from gizmo_gym.actions import ActionError, apply_action, format_action, parse_action
 from gizmo_gym.metrics import rotation_error_deg
 from gizmo_gym.pose import PoseState, transform_points
 from gizmo_gym.tasks.meshes import canonicalize, load_ycb
@@ -144,3 +144,16 @@ def test_hf_policy_from_a_tiny_checkpoint_runs_an_episode(tasks, tmp_path):
         env.close()
     assert rec["turns"] == 2 and len(rec["actions"]) == 2  # a random model's text is rejected, turns still count
     assert all(isinstance(t, str) for t in rec["actions"])
+    # the env judged each text as the grammar does; rejected texts leave the pose where it was
+    valid = []
+    for text in rec["actions"]:
+        try:
+            parse_action(text)
+            valid.append(True)
+        except ActionError:
+            valid.append(False)
+    assert [a["valid"] for a in rec["action_info"]] == valid
+    assert rec["invalid_actions"] == valid.count(False)
+    if not any(valid):
+        assert PoseState.from_dict(rec["final_pose"]).allclose(tasks[0].initial, atol=1e-12)
+        assert rec["stopped"] is False and rec["truncated"] is True

@@ -154,7 +154,7 @@ def test_context_is_shared_and_recreated_after_release():
     assert ctx is get_context()
     release_context()
     ctx2 = get_context()
-    assert ctx2 is get_context()
+    assert ctx2 is not ctx and ctx2 is get_context()  # a fresh context, shared again
     cam = Camera(K64, np.eye(4), 64, 48)
     _, depth, _ = render_rgbd([_quad(-1, 1, -1, 1, 2.0)], cam)
     assert abs(depth[24, 32] - 2.0) <= 2 * np.spacing(np.float32(2.0))

@@ -246,6 +246,14 @@ def test_permute_axis_cache_is_keyed_on_size():
         assert np.array_equal(ib, ic)
     for (_, ia), (_, ib) in zip(a[2:], b[2:]):
         assert np.array_equal(ia, ib)
+    # a new aspect ratio (same centre and rotation as ``other``) changes the views, and the renderer that
+    # drew ``other`` just before draws exactly what a fresh one does
+    stretched = PoseState(other.center, other.rotation, other.size * [1.6, 1.0, 0.6])
+    d = r.render_views(stretched, mode="permute_axis", main_frames=[0])
+    e = make_renderer(pts, cols).render_views(stretched, mode="permute_axis", main_frames=[0])
+    for (cap, ib), (_, id_), (_, ie) in zip(b[2:], d[2:], e[2:]):
+        assert np.array_equal(id_, ie), cap
+        assert (ib != id_).any(-1).sum() > 100, cap
 
 
 def test_gl_point_path_matches_geometry():

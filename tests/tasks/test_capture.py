@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from gizmo_gym.tasks.capture import DepthNoise, apply_depth_noise, backproject, fuse_frames, intrinsics, look_at, project_points
 
@@ -71,5 +72,22 @@ def test_backproject_inverts_projection_and_fusion_merges_views():
     rgb = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
     p1, c1 = fuse_frames([depth, depth], [rgb, rgb], [K, K], [c2w, c2w], voxel_m=0.0, max_points=10**6)
     assert len(p1) == 2 * depth.size
+    # no voxel grid: both views' points, in order, with their pixels' colours
+    np.testing.assert_allclose(p1, np.concatenate([pts, pts]), atol=1e-6)
+    np.testing.assert_array_equal(c1, np.concatenate([rgb.reshape(-1, 3)[idx]] * 2))
+    # a 10 cm grid: one point per occupied voxel at the mean of its points (and colours), computed by a loop
+    groups = {}
+    for q, c in zip(np.concatenate([pts, pts]), np.concatenate([rgb.reshape(-1, 3)[idx]] * 2)):
+        groups.setdefault(tuple(np.floor(q / 0.1).astype(int)), []).append((q, c))
+    ref_p = np.array([np.mean([q for q, _ in v], 0) for v in groups.values()])
+    ref_c = np.array([np.round(np.mean([c for _, c in v], 0)) for v in groups.values()])
+    pv, cv = fuse_frames([depth, depth], [rgb, rgb], [K, K], [c2w, c2w], voxel_m=0.1, max_points=10**6)
+    assert len(pv) == len(ref_p) < 0.6 * depth.size  # distinct pixels do share voxels
+    d, j = cKDTree(ref_p).query(pv)
+    assert d.max() < 1e-6 and len(set(j)) == len(ref_p)  # one fused point per voxel mean
+    np.testing.assert_array_equal(cv, ref_c[j])
+    # over the cap: distinct points of the uncapped cloud
+    full, _ = fuse_frames([depth, depth], [rgb, rgb], [K, K], [c2w, c2w], voxel_m=0.01, max_points=10**6)
     p2, _ = fuse_frames([depth, depth], [rgb, rgb], [K, K], [c2w, c2w], voxel_m=0.01, max_points=1000)
-    assert len(p2) == 1000 and p2.dtype == np.float32
+    assert len(p2) == 1000 and p2.dtype == np.float32 and len(full) > 1000
+    assert len(np.unique(p2, axis=0)) == 1000 and set(map(tuple, p2)) <= set(map(tuple, full))

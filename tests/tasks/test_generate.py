@@ -1,13 +1,9 @@
 """Synthetic generation: determinism, alignment of the target with the capture, config validation."""
 
-import dataclasses
-import time
-
 import numpy as np
 import pytest
 
 from gizmo_gym.errors import TaskError
-from gizmo_gym.pose import box_corners
 from gizmo_gym.tasks.capture import backproject, project_points
 from gizmo_gym.tasks.format import load_task, save_task
 from gizmo_gym.tasks.generate import TaskGenConfig, default_config, generate_scene, generate_task
@@ -32,7 +28,7 @@ def test_families_and_fields(tasks):
         assert 1 <= len(t.frames) <= 4 and t.frames[0].rgb.shape == (240, 320, 3)
         vis = t.provenance["visible_px"]
         assert vis == sorted(vis, reverse=True) and vis[0] == int(t.frames[0].mask.sum())
-        assert len(t.scene_points) <= 40_000 and t.mismatch in t.provenance["mismatch"]["kind"]
+        assert len(t.scene_points) <= 40_000 and t.mismatch == t.provenance["mismatch"]["kind"]
 
 
 def test_projected_gt_box_matches_the_mask(tasks):
@@ -89,13 +85,30 @@ def test_determinism_independent_of_cache(tmp_path):
     assert c.task_id != a.task_id and not c.initial.allclose(a.initial)
 
 
-def test_default_config_is_fast_with_a_cached_scene():
+def test_tasks_of_one_scene_reuse_its_cached_build(monkeypatch):
+    """Seeds 0-7 of the default config (8 targets per scene) build scene 0 once and share its arrays;
+    each takes the scene's targets in order (most visible first); seed 8 builds scene 1.
+    (The time this saves is measured by ``python benchmarks/tasks.py timing``.)"""
     cfg = default_config()
-    generate_task(cfg, 0)
-    t0 = time.perf_counter()
-    for s in range(1, 8):
-        generate_task(cfg, s)
-    assert (time.perf_counter() - t0) / 7 < 0.5
+    gen_mod._CACHE.clear()
+    built = []
+    real_build = gen_mod._build_scene
+
+    def counting_build(config, scene_index, attempt):
+        built.append(scene_index)
+        return real_build(config, scene_index, attempt)
+
+    monkeypatch.setattr(gen_mod, "_build_scene", counting_build)
+    tasks = [generate_task(cfg, s) for s in range(9)]
+    assert built == [0, 1]
+    scene = generate_scene(cfg, 0)
+    assert built == [0, 1]  # still cached (cache size 2)
+    names = [o.name for o in scene.layout.objects]
+    for s, t in enumerate(tasks[:8]):
+        assert t.provenance["scene_index"] == 0 and t.scene_points is scene.points
+        assert t.provenance["ycb_name"] == names[scene.targets[s % len(scene.targets)]], s
+        assert t.frames[0].depth is scene.depths[t.provenance["frame_indices"][0]]
+    assert tasks[8].provenance["scene_index"] == 1 and tasks[8].scene_points is not scene.points
 
 
 def test_round_trip_of_a_generated_task(tmp_path, tasks):

@@ -41,6 +41,11 @@ def test_seeded(name):
     a = make_initial_pose(name, TARGET, np.random.default_rng(7), observed_points=_observed())
     b = make_initial_pose(name, TARGET, np.random.default_rng(7), observed_points=_observed())
     assert a.allclose(b, atol=0)
+    c = make_initial_pose(name, TARGET, np.random.default_rng(8), observed_points=_observed())
+    if name == "any6d":  # a function of the observed points only
+        assert c.allclose(a, atol=0)
+    else:
+        assert not c.allclose(a, atol=1e-6)
 
 
 def test_error_regimes():
@@ -71,5 +76,13 @@ def test_any6d_uses_only_the_points():
     assert np.allclose(a.center, pts.mean(0))
     # sizes come from the PCA extents: in decreasing order
     assert a.size[0] >= a.size[1] >= a.size[2] * 0.999
+    # independently: principal axes from the SVD of the centred points (signs free), the size the
+    # 2nd-to-98th percentile range along each
+    centred = pts - pts.mean(0)
+    axes = np.linalg.svd(centred, full_matrices=False)[2].T
+    np.testing.assert_allclose(np.abs(a.rotation.T @ axes), np.eye(3), atol=1e-6)
+    assert np.linalg.det(a.rotation) == pytest.approx(1.0)
+    proj = centred @ axes
+    np.testing.assert_allclose(a.size, np.percentile(proj, 98, axis=0) - np.percentile(proj, 2, axis=0), rtol=1e-9)
     with pytest.raises(TaskError, match="observed_points"):
         make_initial_pose("any6d", TARGET, np.random.default_rng(0), observed_points=pts[:3])

@@ -60,6 +60,21 @@ def test_decimation_reduces_faces():
     true = _true()
     v, f = cluster_decimate(true.vertices, true.faces, 8)
     assert len(f) < len(true.faces) / 5 and f.max() < len(v)
+    # vertex clustering, recomputed with a dict: each output vertex is the mean of the input vertices of
+    # one cell of the 8-per-unit grid, each used cell gives one vertex, and every output triangle is an
+    # input triangle whose corners fell into three different cells
+    tv = np.asarray(true.vertices, dtype=np.float64)
+    cell = np.floor((tv - tv.min(0)) / (tv.max(0) - tv.min(0)).max() * 8).astype(int)
+    members = {}
+    for i, c in enumerate(map(tuple, cell)):
+        members.setdefault(c, []).append(i)
+    means = {c: tv[m].mean(0) for c, m in members.items()}
+    keys = list(means)
+    d, j = cKDTree(np.array([means[c] for c in keys])).query(v)
+    assert d.max() < 1e-12 and len(set(j)) == len(v)
+    out_cells = [keys[k] for k in j]
+    expected = {tuple(sorted(tri)) for tri in (tuple(map(tuple, cell[face])) for face in true.faces) if len(set(tri)) == 3}
+    assert {tuple(sorted(out_cells[k] for k in tri)) for tri in f} == expected and len(f) == len(expected)
 
 
 def test_errors():

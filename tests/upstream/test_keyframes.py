@@ -136,10 +136,10 @@ def _room_capture(n=7, seed=0):
     return np.stack(depths), kmat, np.stack(poses)
 
 
-def _brute_c(depths, kmat, poses, i, j, delta):
-    """Per-pixel loop version of c_{i->j} with all valid pixels of frame i."""
+def _brute_hits(depths, kmat, poses, i, j, delta):
+    """Per-pixel loop: {(row, col) valid in frame i: its point is covisible with frame j}, and the valid count."""
     h, w = depths.shape[1:]
-    hits = total = 0
+    hits, total = set(), 0
     w2c = np.linalg.inv(poses[j])
     kinv = np.linalg.inv(kmat)
     for r in range(h):
@@ -155,8 +155,14 @@ def _brute_c(depths, kmat, poses, i, j, delta):
             u, v = (kmat @ q)[:2] / q[2]
             cc, rr = math.floor(u + 0.5), math.floor(v + 0.5)
             if 0 <= cc < w and 0 <= rr < h and depths[j, rr, cc] > 0 and abs(q[2] - depths[j, rr, cc]) <= delta:
-                hits += 1
-    return hits / total if total else 0.0
+                hits.add((r, c))
+    return hits, total
+
+
+def _brute_c(depths, kmat, poses, i, j, delta):
+    """Per-pixel loop version of c_{i->j} with all valid pixels of frame i."""
+    hits, total = _brute_hits(depths, kmat, poses, i, j, delta)
+    return len(hits) / total if total else 0.0
 
 
 def test_vectorised_matrix_matches_per_pixel_loops_and_traversal_matches_matrix():
@@ -186,6 +192,18 @@ def test_sampling_is_deterministic_and_bounded():
     b = kf.sample_points(depths, kmat, poses, n_points=50, seed=3)
     assert a.points.shape == (len(depths), 50, 3) and a.valid.all()
     np.testing.assert_array_equal(a.points, b.points)
+    # every sample is a distinct valid pixel of its own frame, back-projected: in its camera it lands on
+    # an integer pixel centre at that pixel's depth (as stored: float32)
+    d32 = depths.astype(np.float32).astype(np.float64)
+    for i in range(len(depths)):
+        q = (a.points[i] - poses[i, :3, 3]) @ poses[i, :3, :3]  # camera coordinates
+        uv = (q @ kmat.T)[:, :2] / q[:, 2:]
+        px = np.rint(uv).astype(int)
+        np.testing.assert_allclose(uv, px, atol=1e-9)
+        assert len({tuple(p) for p in px}) == 50
+        np.testing.assert_allclose(q[:, 2], d32[i, px[:, 1], px[:, 0]], rtol=1e-12)
+    other = kf.sample_points(depths, kmat, poses, n_points=50, seed=4)
+    assert not np.array_equal(other.points, a.points)
     assert kf.select_keyframes(depths, kmat, poses, n_points=50) == kf.select_keyframes(depths, kmat, poses, n_points=50)
 
 
@@ -200,6 +218,18 @@ def test_coverage_of_shifted_pair_and_of_all_frames():
     assert full.mean == 1.0 and full.worst == 1.0
     index = kf.CoverageIndex(rd, rk, rp)
     assert index.evaluate([0]).mean < index.evaluate([0, 3]).mean <= 1.0
+    # against per-pixel loops (every valid pixel is sampled: 12 x 16 < n_points): a pixel is covered when
+    # it is covisible with at least one keyframe
+    for keys in ([0], [0, 3], [1, 4, 6]):
+        covered, totals = [], []
+        for i in range(len(rd)):
+            hits = set().union(*(_brute_hits(rd, rk, rp, i, k, kf.DEFAULT_DELTA_M)[0] for k in keys))
+            covered.append(len(hits))
+            totals.append(int((rd[i] > 0).sum()))
+        got = index.evaluate(keys)
+        np.testing.assert_allclose(got.per_frame, np.array(covered) / totals, rtol=0, atol=1e-12)
+        assert got.mean == pytest.approx(sum(covered) / sum(totals), abs=1e-12)
+        assert got.worst == pytest.approx(min(np.array(covered) / totals), abs=1e-12)
 
 
 def test_uniform_keyframes():
@@ -219,6 +249,8 @@ def test_uniform_keyframes_sorted_unique_from_zero(n, data):
     assert len(idx) == k and idx[0] == 0 and idx == sorted(set(idx)) and idx[-1] <= n - 1
     if k > 1:
         assert idx[-1] == n - 1
+        gaps = np.diff(idx)
+        assert gaps.max() - gaps.min() <= 1  # evenly spread: gaps of floor or ceil of (n - 1) / (k - 1)
 
 
 def test_bad_inputs_raise_capture_errors():
@@ -244,17 +276,26 @@ def test_bad_inputs_raise_capture_errors():
 
 
 @pytest.mark.skipif(not REALDATA.is_dir(), reason="../shared/realdata/7scenes is absent")
-def test_7scenes_prefix_runs_fast_and_beats_nothing_trivial():
-    import time
-
+def test_7scenes_keyframes_follow_the_full_matrix_and_beat_one_frame():
+    """On real depth (holes, noise, tracker poses) the incremental selection keeps exactly the frames the
+    traversal rule picks on the full similarity matrix. Every 5th frame: the camera comes back to places
+    it has seen, so comparing with the last keyframe only would not do. Speed: ``upstream.bench_keyframes``."""
     from upstream.capture import load_7scenes
 
-    cap = load_7scenes(REALDATA, max_frames=60, downsample=4)
+    cap = load_7scenes(REALDATA, step=5, max_frames=60, downsample=4)
     assert cap.depths.shape == (60, 120, 160) and cap.depths.max() < 10.0
-    t0 = time.perf_counter()
-    keys = kf.select_keyframes(cap.depths, cap.intrinsics, cap.poses)
-    assert time.perf_counter() - t0 < 5.0
-    assert keys[0] == 0 and keys == sorted(set(keys)) and 1 < len(keys) < 60
+    s = kf.similarity_matrix(cap.depths, cap.intrinsics, cap.poses)  # same defaults and sampling seed
+    for thr in (0.3, kf.DEFAULT_THRESHOLD):
+        keys = kf.select_keyframes(cap.depths, cap.intrinsics, cap.poses, threshold=thr)
+        assert keys[0] == 0 and keys == sorted(set(keys)) and 1 < len(keys) < 60
+        keep, last_only = [0], [0]
+        for i in range(1, len(s)):
+            if all(s[i, k] < thr for k in keep):
+                keep.append(i)
+            if s[i, last_only[-1]] < thr:
+                last_only.append(i)
+        assert keys == keep, thr
+        assert keys != last_only, thr  # the revisits matter at this threshold
     index = kf.CoverageIndex(cap.depths, cap.intrinsics, cap.poses, seed=1)
     assert index.evaluate(keys).mean > index.evaluate([0]).mean
 

@@ -68,11 +68,23 @@ def test_oracle_is_seeded_and_noisy(world):
     a = OracleDetector(objs, ids, seed=1).detect(cap, 3)
     b = OracleDetector(objs, ids, seed=1).detect(cap, 3)
     assert [o.box3d.center.tolist() for o in a] == [o.box3d.center.tolist() for o in b]
+    other = OracleDetector(objs, ids, seed=2).detect(cap, 3)
+    assert [o.box3d.center.tolist() for o in other] != [o.box3d.center.tolist() for o in a]
+    # the default noise moves every box off the truth
+    assert a and all(max(box_iou_3d(o.box3d, g) for _, g, _ in gt) < 0.999 for o in a)
     exact = OracleDetector(objs, ids, seed=1, center_noise_rel=0, size_noise_rel=0, yaw_noise_deg=0, miss_rate=0,
                            false_positives=0, confusion_rate=0).detect(cap, 3)
     assert all(max(box_iou_3d(o.box3d, g) for _, g, _ in gt) > 0.999 for o in exact)
-    total = sum(len(OracleDetector(objs, ids, seed=s, miss_rate=1.0, false_positives=2.0).detect(cap, 0)) for s in range(10))
-    assert total > 0  # only false positives remain when everything is missed
+    # without misses: exactly the objects with >= min_pixels visible pixels of valid depth, with their masks
+    seen = [(cat, k) for cat, _, k in gt if ((ids[3] == k) & (cap.depths[3] > 0)).sum() >= 30]
+    assert len(seen) >= 2 and [o.category for o in exact] == [cat for cat, _ in seen]
+    for o, (_, k) in zip(exact, seen):
+        np.testing.assert_array_equal(o.mask, (ids[3] == k) & (cap.depths[3] > 0))
+    # everything missed: only false positives remain (their scores are drawn in [0.2, 0.6)), none without them
+    fps = [o for s in range(10) for o in OracleDetector(objs, ids, seed=s, miss_rate=1.0, false_positives=2.0).detect(cap, 0)]
+    assert len(fps) > 0 and all(0.2 <= o.score < 0.6 for o in fps)
+    assert all(OracleDetector(objs, ids, seed=s, miss_rate=1.0, false_positives=0.0).detect(cap, f) == []
+               for s in range(3) for f in range(len(cap)))
 
 
 def test_grouping_needs_other_frame_same_category_and_3d_agreement():
@@ -150,11 +162,23 @@ def test_scene_graph_round_trip(tmp_path, world):
         load_scene_graph(tmp_path / "missing")
 
 
+class _RecordingDetector:
+    """Delegates to another detector and records the frames it is asked about."""
+
+    def __init__(self, inner):
+        self.inner, self.frames = inner, []
+
+    def detect(self, capture, frame):
+        self.frames.append(frame)
+        return self.inner.detect(capture, frame)
+
+
 def test_uniform_keyframe_config_and_bad_mode(world):
     cap, _, _ = world
-    det = GeometricDetector(min_points=15)
+    det = _RecordingDetector(GeometricDetector(min_points=15))
     g = parse_capture(cap, det, ParseConfig(keyframes="uniform", n_keyframes=3, refine=False))
-    assert all(n.cue == "object" for n in g.nodes)
+    assert det.frames == [0, 6, 11]  # round(j * 11 / 2) over the 12 frames
+    assert len(g.nodes) >= 3 and all(n.cue == "object" for n in g.nodes)
     from upstream.errors import CaptureError
 
     with pytest.raises(CaptureError):

@@ -66,7 +66,8 @@ def test_bundle_to_task_frames_poses_and_validity(world):
     best = int(np.argmax([m.sum() for m in node.masks]))
     np.testing.assert_array_equal(task.frames[0].depth, cap.depths[node.views[best]])
     np.testing.assert_array_equal(task.frames[0].box2d, node.boxes2d[best])
-    assert task.frames[0].rgb.shape == cap.depths.shape[1:] + (3,)  # no colour: a depth shading
+    assert cap.colors is None  # no colour: the frames carry the capture's grey depth shading
+    np.testing.assert_array_equal(task.frames[0].rgb, capture_rgb(cap, node.views[best]))
     # without ground truth the task is unscored and its target is x0
     free = bundle_to_task(node, cap, asset, scene_points=pts, scene_colors=np.zeros((10, 3), np.uint8), task_id="t1")
     assert free.target.allclose(free.initial) and free.provenance["scored"] is False
@@ -97,6 +98,18 @@ def test_capture_rgb_uses_colour_and_checks_its_size(world):
     wrong = replace(cap, colors=np.zeros((len(cap), 4, 4, 3), np.uint8))
     with pytest.raises(CaptureError, match="does not match depth"):
         capture_rgb(wrong, 0)
+    # no colour: grey, black where depth is invalid, brighter when nearer, the nearest 2% white
+    d = cap.depths[0].copy()
+    d[:5] = 0.0  # a band of invalid depth
+    grey = capture_rgb(replace(cap, depths=np.concatenate([d[None], cap.depths[1:]])), 0)
+    assert grey.shape == d.shape + (3,) and grey.dtype == np.uint8
+    assert (grey[..., 0] == grey[..., 1]).all() and (grey[..., 0] == grey[..., 2]).all()
+    g, valid = grey[..., 0].astype(int), d > 0
+    assert (g[~valid] == 0).all() and g[valid].min() >= 40
+    order = np.argsort(d[valid], kind="stable")
+    assert (np.diff(g[valid][order]) <= 0).all()  # monotone in depth
+    assert (g[valid][d[valid] <= np.quantile(d[valid], 0.02)] == 255).all()
+    assert len(np.unique(g[valid])) > 50  # a shading, not a constant
 
 
 # ------------------------------------------------------------------ config
@@ -224,13 +237,22 @@ def test_bad_capture_specs():
 
 
 def test_keyframe_benchmark_rows_compare_equal_counts(tiny):
+    from upstream import keyframes as kf
     from upstream.bench_synthetic import keyframe_rows, keyframe_table
 
     cfg, scene, _ = tiny
+    cap, p = scene.capture, cfg.parse
     (row,) = keyframe_rows(scene, cfg, [0.6])
-    assert len(row["geo_keyframes"]) == len(row["uniform_keyframes"]) == row["n_keyframes"]
-    assert row["geo_keyframes"][0] == row["uniform_keyframes"][0] == 0
+    geo = kf.select_keyframes(cap.depths, cap.intrinsics, cap.poses, delta=p.delta, lam=p.lam, tau=p.tau, threshold=0.6)
+    assert row["geo_keyframes"] == geo and row["n_keyframes"] == len(geo) > 1
+    assert row["uniform_keyframes"] == kf.uniform_keyframes(len(cap), len(geo))
+    index = kf.CoverageIndex(cap.depths, cap.intrinsics, cap.poses, delta=p.delta, seed=1)  # held-out points
     for name in ("geo", "uniform"):
+        cov = index.evaluate(row[f"{name}_keyframes"])
+        assert (row[f"{name}_coverage"], row[f"{name}_worst"]) == (cov.mean, cov.worst)
         assert 0.0 <= row[f"{name}_worst"] <= row[f"{name}_coverage"] <= 1.0
         assert 0.0 <= row[f"{name}_map"] <= 1.0
-    assert "| 0.60 |" in keyframe_table([row], [0.6])
+    vals = [row[k] for k in ("geo_coverage", "uniform_coverage", "geo_worst", "uniform_worst", "geo_map", "uniform_map",
+                             "geo_ap25", "uniform_ap25", "geo_ap50", "uniform_ap50")]
+    line = f"| 0.60 | {len(geo):.1f} | " + " | ".join(f"{v:.4f}" for v in vals) + " |"
+    assert keyframe_table([row], [0.6]).splitlines()[2] == line
