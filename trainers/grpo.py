@@ -476,6 +476,18 @@ def _trainer_class():
                 inputs = {**inputs, "advantages": (adv[:, None] if adv.dim() == 1 else adv) * w}
             return super()._compute_loss(model, inputs)
 
+        def _load_from_checkpoint(self, resume_from_checkpoint, model=None):
+            # Trainer's resume loads model.safetensors with a non-strict load_state_dict, but save_pretrained wrote
+            # the checkpoint key layout (``visual.*``, ``model.layers.*``): for Qwen2.5-VL only ``lm_head`` matched and
+            # a full fine-tuning run silently resumed from its starting weights (transformers#43701). Full weights are
+            # loaded through from_pretrained's key mapping instead; adapters (LoRA) and FSDP keep Trainer's path.
+            ckpt = Path(resume_from_checkpoint)
+            full = (ckpt / "model.safetensors").is_file() or (ckpt / "model.safetensors.index.json").is_file()
+            if model is not None or self.is_fsdp_enabled or not full:
+                return super()._load_from_checkpoint(resume_from_checkpoint, model)
+            loaded = type(self.model).from_pretrained(str(ckpt), dtype=next(self.model.parameters()).dtype)
+            self.model.load_state_dict(loaded.state_dict())  # strict: every key must match
+
     return GizmoGRPOTrainer
 
 
