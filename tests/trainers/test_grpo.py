@@ -19,9 +19,12 @@ def test_configs_carry_the_paper_values():
     assert gpu.prompts_per_iteration >= 40 and gpu.prompts_per_iteration * gpu.num_generations >= 320
     assert gpu.num_generations == 8 and gpu.temperature == 0.7 and gpu.num_iterations == 2
     assert gpu.env.max_turns == 12 and gpu.env.num_views == 4 and gpu.env.invalid_action == "terminate"
-    assert gpu.epsilon_high > gpu.epsilon and gpu.delta and gpu.tis and gpu.use_vllm
+    # clip-higher, dual clip and TIS with vLLM log-probs, at the recipe's values (TRAINING_NOTES.md)
+    assert (gpu.epsilon, gpu.epsilon_high, gpu.delta, gpu.tis, gpu.tis_clip, gpu.use_vllm) == \
+        (0.2, 0.28, 3.0, True, 2.0, True)
     tiny = load_config(REPO / "configs" / "grpo" / "tiny.yaml", GRPORunConfig)
     assert tiny.num_generations == 8 and tiny.max_steps == tiny.iterations * 2
+    assert (tiny.epsilon, tiny.epsilon_high, tiny.delta, tiny.tis, tiny.tis_clip) == (0.2, 0.28, 3.0, True, 2.0)
     with pytest.raises(ConfigError):
         GRPORunConfig(model="m", output_dir="o", prompts_per_iteration=3, num_generations=8,
                       per_device_train_batch_size=16)

@@ -42,7 +42,8 @@ def test_vlm_policy_caps_each_turn_and_records_sampler_logprobs(tiny):
     gens = pol.generate([_obs(2), _obs(1, "Turn 2 of 3 (2 left).")])
     assert len(gens) == 2
     for g in gens:
-        assert 1 <= len(g.token_ids) <= 6 and len(g.logprobs) == len(g.token_ids)
+        assert len(g.logprobs) == len(g.token_ids) and 1 <= len(g.token_ids) <= 6
+        assert len(g.token_ids) == 6 or g.finished  # only an EOS ends a turn before the cap
         assert all(lp <= 0 and math.isfinite(lp) for lp in g.logprobs)
         assert g.finished == (g.token_ids[-1] == processor.tokenizer.eos_token_id)
         assert model.config.image_token_id not in g.token_ids  # never samples an image placeholder

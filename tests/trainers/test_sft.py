@@ -66,11 +66,36 @@ def test_checkpoint_resume_and_logged_metrics(tiny_vlm_dir, tmp_path):
     first = train(_cfg(tiny_vlm_dir, out, max_steps=2), train_dataset=ds)
     assert first["global_step"] == 2 and (out / "checkpoint-2").is_dir() and (out / "final" / "config.json").is_file()
     assert len(first["loss_curve"]) == 2
-    assert all(0.0 < s < 1.0 for s in first["supervised_token_share"])
+    # the logged share is loss-bearing / attended tokens of each step's batch, replayed here from the seeded loader
+    from transformers import set_seed
+
+    replay = build_trainer(_cfg(tiny_vlm_dir, tmp_path / "replay", max_steps=2), train_dataset=ds)
+    set_seed(replay.args.seed)
+    batches = iter(replay.get_train_dataloader())
+    shares = [(b["labels"] != -100).sum().item() / b["attention_mask"].sum().item()
+              for b in (next(batches), next(batches))]
+    assert first["supervised_token_share"] == pytest.approx(shares) and 0.05 < min(shares) < max(shares) < 0.5
     second = train(_cfg(tiny_vlm_dir, out, max_steps=4), train_dataset=ds)
     assert second["resumed_from"].endswith("checkpoint-2") and second["global_step"] == 4
     # the restored log history carries steps 1-2 from the checkpoint; steps 3-4 are new
     assert len(second["loss_curve"]) == 4 and second["loss_curve"][:2] == pytest.approx(first["loss_curve"])
+
+
+@pytest.mark.xfail(strict=True, reason="trainers/sft.py: Trainer's resume loads the checkpoint with a raw "
+                   "load_state_dict whose keys (visual.*, model.layers.*) do not match Qwen2.5-VL's, so only "
+                   "lm_head is restored (transformers#43701); trainers/grpo.py overrides _load_from_checkpoint")
+def test_resume_restores_the_checkpoint_weights(tiny_vlm_dir, tmp_path):
+    from trainers.models import load_model
+
+    ds = conversation_dataset(4, seed=4)
+    out = tmp_path / "run"
+    train(_cfg(tiny_vlm_dir, out, max_steps=1, save_steps=1, warmup_steps=0), train_dataset=ds)
+    # resuming at max_steps trains nothing more: final/ must hold exactly the checkpoint's weights
+    train(_cfg(tiny_vlm_dir, out, max_steps=1, save_steps=1, warmup_steps=0), train_dataset=ds)
+    ckpt, final = load_model(str(out / "checkpoint-1")).state_dict(), load_model(str(out / "final")).state_dict()
+    initial = load_model(str(tiny_vlm_dir)).state_dict()
+    assert not all(torch.equal(ckpt[k], initial[k]) for k in ckpt)
+    assert [k for k in ckpt if not torch.equal(ckpt[k], final[k])] == []
 
 
 def test_lora_trains_only_the_adapter(tiny_vlm_dir, tmp_path):

@@ -22,7 +22,9 @@ def test_tiny_vlm_loads_through_auto_classes(tiny_vlm_dir):
 
     import trainers.tiny  # noqa: F401  (registers the image-only processor class)
 
-    model = AutoModelForImageTextToText.from_pretrained(tiny_vlm_dir)
+    model, info = AutoModelForImageTextToText.from_pretrained(tiny_vlm_dir, output_loading_info=True)
+    # every saved tensor is used and none is left at a fresh random init
+    assert not info["missing_keys"] and not info["unexpected_keys"] and not info["mismatched_keys"]
     processor = AutoProcessor.from_pretrained(tiny_vlm_dir)
     assert type(model).__name__ == "Qwen2_5_VLForConditionalGeneration"
     assert type(processor).__name__ == "ImageOnlyQwenVLProcessor"
