@@ -1,13 +1,15 @@
-"""Example observations for the docs: ``python -m gizmo_gym.render.examples --out docs/img/observation``.
+"""Example observations for docs/observation.md: ``python benchmarks/figures_observation.py --out docs/img/observation``.
 
 Renders every view mode from two real tasks built by :mod:`gizmo_gym.tasks` — synthetic task 0 of the
 default generation config, and the first task of the real YCB-Video frames in ``../shared/realdata/ycbv``
 (skipped with a message when that folder is absent) — at the task's initial pose and at its target pose.
 Each PNG is one observation: its images side by side (two rows for the ``permute_axis`` mode).
 
-``python -m gizmo_gym.render.examples --cue-stats`` instead prints, for synthetic tasks 0-2 and the first
+``python benchmarks/figures_observation.py --cue-stats`` instead prints, for synthetic tasks 0-2 and the first
 YCB-Video task, the share of asset pixels that show the occlusion cue at the TARGET pose, with the
 default tolerance and with the former fixed 1 cm (the table in ``docs/observation.md``).
+
+Also runs as ``python -m benchmarks.figures_observation`` from the repository root.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gizmo_gym.render.observation import ObservationRenderer
+from gizmo_gym.render import ObservationRenderer, tile_images
+from gizmo_gym.tasks import default_config, generate_task, load_ycbv_tasks
 
 __all__ = ["renderer_for_task", "save_observation", "cue_statistics", "main"]
 
@@ -35,15 +38,8 @@ def save_observation(views, path: Path, per_row: int = 4) -> Path:
     """Tile ``[(caption, image), ...]`` into rows of ``per_row`` images and write a PNG."""
     from PIL import Image
 
-    imgs = [im for _, im in views]
-    s = imgs[0].shape[0]
-    rows = [imgs[i : i + per_row] for i in range(0, len(imgs), per_row)]
-    grid = np.zeros((s * len(rows), s * min(per_row, len(imgs)), 3), np.uint8)
-    for r, row in enumerate(rows):
-        for c, im in enumerate(row):
-            grid[r * s : (r + 1) * s, c * s : (c + 1) * s] = im
     path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(grid).save(path, optimize=True)
+    Image.fromarray(tile_images([im for _, im in views], per_row=per_row)).save(path, optimize=True)
     return path
 
 
@@ -97,8 +93,6 @@ def main(argv=None) -> list[Path]:
     ap.add_argument("--cue-stats", action="store_true", help="print occlusion-cue shares at the target pose instead")
     args = ap.parse_args(argv)
     out = Path(args.out)
-    from gizmo_gym.tasks import default_config, generate_task, load_ycbv_tasks
-
     if args.cue_stats:
         tasks = [(f"synthetic {i} ({generate_task(default_config(), i).category})", generate_task(default_config(), i)) for i in range(3)]
         try:

@@ -1,0 +1,1 @@
+"""Benchmarks and figure scripts; each runs as ``python benchmarks/NAME.py`` or ``python -m benchmarks.NAME``."""
