@@ -5,12 +5,16 @@
 * :mod:`~gizmo_gym.render.camera` — ``Camera`` (pinhole, OpenCV convention, integer pixel centres) and
   ``OrthoCamera``.
 * :mod:`~gizmo_gym.render.rgbd` — ``MeshInstance`` and ``render_rgbd`` (simulated RGB-D captures).
-* :mod:`~gizmo_gym.render.observation` — ``ObservationRenderer``: every image of a GizmoAct observation.
+* :mod:`~gizmo_gym.render.observation` — ``ObservationRenderer``: every image of a GizmoAct observation,
+  built from :mod:`~gizmo_gym.render.compose` (tile planning, CPU compositing),
+  :mod:`~gizmo_gym.render.gl_passes` (its GL objects and passes) and :mod:`~gizmo_gym.render.canonical`
+  (orthographic views resampled from per-axis G-buffers).
 * :mod:`~gizmo_gym.render.tiling` — ``tile_images``: images in rows, as one picture.
 * :mod:`~gizmo_gym.render.splat`, :mod:`~gizmo_gym.render.overlay`, :mod:`~gizmo_gym.render.shaders` —
   Morton order and the CPU point splat; box / gizmo / caption overlays; GLSL sources.
 
-Imports nothing from ``expert``, ``trainers`` or ``upstream``.
+Imports only the core of ``gizmo_gym`` (errors, pose): nothing from ``tasks``, the env, ``expert``, ``trainers``
+or ``upstream``.
 """
 
 from gizmo_gym.render.camera import Camera, OrthoCamera, look_at_pose
