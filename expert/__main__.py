@@ -24,15 +24,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--image-size", type=int, default=448)
     a = ap.parse_args(argv)
 
-    import gymnasium as gym
     from PIL import Image
 
-    import gizmo_gym  # noqa: F401
     from expert.inject import InjectingExpert, InjectionConfig
+    from gizmo_gym.env_config import EnvConfig, make_env
+    from gizmo_gym.errors import ConfigError
 
+    try:
+        cfg = EnvConfig(initializer=a.initializer, image_size=a.image_size).validate()
+    except ConfigError as e:
+        ap.error(str(e))
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    env = gym.make("GizmoPlacement-v0", initializer=a.initializer, image_size=a.image_size, render_mode="rgb_array")
+    env = make_env(cfg, render_mode="rgb_array")
     obs, info = env.reset(seed=a.seed)
     task = env.unwrapped.task
     policy = InjectingExpert(seed=a.seed, config=InjectionConfig(prob=0.5 if a.inject else 0.0))

@@ -21,7 +21,7 @@ from gizmo_gym.actions import Action, PermuteAxis, Stop, SwitchObs, UpdatePose, 
 from gizmo_gym.errors import ActionError, PoseError
 from gizmo_gym.pose import AXIS_PERMUTATIONS, PoseState
 
-from expert.policy import ExpertPolicy, nearest_symmetric_target, residuals, _active
+from expert.policy import ExpertPolicy, active_dimensions, nearest_symmetric_target, residuals
 
 __all__ = ["InjectionConfig", "InjectingExpert", "UPDATE_ERRORS", "PERMUTATION_ERRORS", "corrupt_update", "simulate_expert"]
 
@@ -171,7 +171,7 @@ class InjectingExpert:
             # ignore the permutation view: an update_pose that corrects only part of the rotation
             tgt = nearest_symmetric_target(state, target, symmetry)
             res = residuals(state, tgt)
-            if not _active(res):
+            if not active_dimensions(res):
                 return None
             frac = rng.uniform(0.2, 0.6)
             return UpdatePose(rotate={k: v * frac for k, v in res["rotate"].items()})

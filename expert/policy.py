@@ -33,7 +33,7 @@ from gizmo_gym.pose import (
     solve_update_pose,
 )
 
-__all__ = ["ExpertConfig", "ExpertPolicy", "nearest_symmetric_target", "residuals", "PRECISION"]
+__all__ = ["ExpertConfig", "ExpertPolicy", "active_dimensions", "nearest_symmetric_target", "residuals", "PRECISION"]
 
 #: Half a unit of the last printed decimal: a residual below this formats as 0.00.
 PRECISION = 0.005
@@ -71,7 +71,9 @@ def residuals(state: PoseState, target: PoseState) -> dict[str, dict[str, float]
     return {"rotate": rot, "translate": trans, "scale": scale}
 
 
-def _active(res: dict[str, dict[str, float]]) -> list[tuple[str, str, float]]:
+def active_dimensions(res: dict[str, dict[str, float]]) -> list[tuple[str, str, float]]:
+    """The ``(field, axis, delta)`` of ``residuals`` that would not round to 0 at the interface's precision
+    (``|delta| >= PRECISION``); the expert stops when there are none."""
     return [(f, k, v) for f, d in res.items() for k, v in d.items() if abs(v) >= PRECISION]
 
 
@@ -140,7 +142,7 @@ class ExpertPolicy:
     def plan_update(self, state: PoseState, target: PoseState, turns_left: int) -> UpdatePose | None:
         """The next ``update_pose`` (None when no dimension is active)."""
         res = residuals(state, target)
-        active = _active(res)
+        active = active_dimensions(res)
         if not active:
             return None
         rot_active = any(f == "rotate" for f, _, _ in active)

@@ -61,6 +61,11 @@ def summarize(ds) -> dict:
     }
 
 
+def _image_size(config: dict) -> int:
+    """The image size of a manifest's config (under ``env:``; at the top level in sets written before it)."""
+    return config["env"]["image_size"] if "env" in config else config["image_size"]
+
+
 def to_markdown(s: dict, manifest: dict | None = None) -> str:
     out = [f"- conversations: {s['conversations']}; turns per trajectory: mean {s['turns']['mean']:.2f}, "
            f"min {s['turns']['min']}, max {s['turns']['max']}; histogram {s['turns']['histogram']}",
@@ -77,7 +82,7 @@ def to_markdown(s: dict, manifest: dict | None = None) -> str:
         w = manifest.get("worker_seconds", {})
         tot = sum(w.values()) or 1.0
         out += ["", f"- throughput: {manifest.get('conversations_per_minute') or 0:.1f} conversations/min "
-                f"({manifest['config']['workers']} workers, {manifest['config']['image_size']} px); worker time: "
+                f"({manifest['config']['workers']} workers, {_image_size(manifest['config'])} px); worker time: "
                 + ", ".join(f"{k} {v / tot:.0%}" for k, v in w.items())]
     return "\n".join(out)
 
@@ -87,7 +92,7 @@ def main(argv=None) -> int:
     ap.add_argument("out")
     ap.add_argument("--markdown", action="store_true")
     a = ap.parse_args(argv)
-    from expert.generate import load_conversations
+    from expert.dataset import load_conversations
 
     s = summarize(load_conversations(a.out))
     man_path = Path(a.out) / "manifest.json"

@@ -20,7 +20,8 @@ from gymnasium import spaces
 
 from gizmo_gym.actions import MAX_ACTION_CHARS, Action, ActionError, Stop, SwitchObs, action_to_dict, apply_action, parse_action
 from gizmo_gym.conversation import instruction_text
-from gizmo_gym.errors import PoseError, TaskError
+from gizmo_gym.env_config import EnvConfig
+from gizmo_gym.errors import ConfigError, PoseError, TaskError
 from gizmo_gym.pose import PoseState
 from gizmo_gym.rewards import giou_level, quantized_reward, rotation_level
 from gizmo_gym.scoring import TaskScorer
@@ -32,7 +33,6 @@ __all__ = ["GizmoPlacementEnv", "TEXT_CHARSET", "MAX_PROMPT_CHARS"]
 TEXT_CHARSET = "".join(sorted(set(string.printable)))
 MAX_PROMPT_CHARS = 4096
 ORTHO_AXES = ("x", "y", "z")
-INVALID_POLICIES = ("terminate", "reject")
 
 
 @dataclass
@@ -99,16 +99,15 @@ class GizmoPlacementEnv(gym.Env):
     ):
         from gizmo_gym import tasks as T  # imported here: task generation pulls in trimesh and the meshes
 
-        if not 1 <= int(num_views) <= 4:
-            raise ValueError(f"num_views must be 1..4, got {num_views}")
-        if invalid_action not in INVALID_POLICIES:
-            raise ValueError(f"invalid_action must be one of {INVALID_POLICIES}, got {invalid_action!r}")
-        if initializer is not None and initializer not in T.INITIALIZERS:
-            raise ValueError(f"initializer must be one of {T.INITIALIZERS} or None, got {initializer!r}")
+        # one validation layer: the options of EnvConfig (in-memory task sources are checked below)
+        EnvConfig(
+            initializer=initializer, max_turns=_plain(max_turns), num_views=_plain(num_views),
+            aux_views=_plain(aux_views), ortho=_plain(ortho), image_size=_plain(image_size),
+            invalid_action=invalid_action, exclude_symmetric=_plain(exclude_symmetric),
+            asset_points=_plain(asset_points),
+        ).validate()
         if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        if int(max_turns) < 1 or int(image_size) < 32:
-            raise ValueError("max_turns must be >= 1 and image_size >= 32")
+            raise ConfigError(f"render_mode: expected None or 'rgb_array', got {render_mode!r}")
         self.max_turns = int(max_turns)
         self.num_views = int(num_views)
         self.aux_views = int(aux_views)
@@ -120,8 +119,8 @@ class GizmoPlacementEnv(gym.Env):
         self.asset_points = int(asset_points)
         self.render_mode = render_mode
 
-        self._task_list: Sequence | None = None
-        self._gen_config = None
+        self._task_source: Sequence | None = None
+        self._task_config = None
         if tasks is None:
             cfg = task_config
             if cfg is None:
@@ -130,15 +129,15 @@ class GizmoPlacementEnv(gym.Env):
                 cfg = T.TaskGenConfig.from_yaml(cfg)
             if initializer is not None:
                 cfg = dataclasses.replace(cfg, initializer=initializer)
-            self._gen_config = cfg
+            self._task_config = cfg
         elif isinstance(tasks, T.Task):
-            self._task_list = [tasks]
+            self._task_source = (tasks,)
         elif isinstance(tasks, (str, os.PathLike)):
             p = Path(tasks)
-            self._task_list = T.TaskSet(p) if p.is_dir() else [T.load_task(p)]
+            self._task_source = T.TaskSet(p) if p.is_dir() else (T.load_task(p),)
         else:
-            self._task_list = list(tasks) if not isinstance(tasks, T.TaskSet) else tasks
-        if self._task_list is not None and len(self._task_list) == 0:
+            self._task_source = tasks if isinstance(tasks, T.TaskSet) else tuple(tasks)
+        if self._task_source is not None and len(self._task_source) == 0:
             raise TaskError("the task source is empty")
 
         n_default = 2 * self.num_views + self.aux_views + len(self.ortho_axes)
@@ -164,6 +163,26 @@ class GizmoPlacementEnv(gym.Env):
         #: Seconds spent in the renderer since construction (for throughput breakdowns).
         self.render_seconds = 0.0
 
+    # ------------------------------------------------------------------ task source (read-only)
+    @property
+    def task_source(self) -> Sequence | None:
+        """The tasks drawn from (a ``TaskSet`` or a tuple of ``Task``), or ``None`` when tasks are generated.
+
+        ``reset(options={"task": i})`` picks ``task_source[i]``; an unseeded draw picks a random one."""
+        return self._task_source
+
+    @property
+    def task_config(self):
+        """The ``TaskGenConfig`` that generated tasks come from (with ``initializer`` applied), or ``None``
+        when tasks come from ``task_source``. ``reset(options={"task": seed})`` generates
+        ``gizmo_gym.tasks.generate_task(task_config, seed)``."""
+        return self._task_config
+
+    @property
+    def num_tasks(self) -> int | None:
+        """``len(task_source)``, or ``None`` when tasks are generated (the generator has no end)."""
+        return None if self._task_source is None else len(self._task_source)
+
     # ------------------------------------------------------------------ task handling
     def _draw_task(self, options: dict | None):
         from gizmo_gym import tasks as T
@@ -171,24 +190,24 @@ class GizmoPlacementEnv(gym.Env):
         opt = (options or {}).get("task")
         if isinstance(opt, T.Task):
             task = opt
-        elif opt is not None and self._task_list is not None:
+        elif opt is not None and self._task_source is not None:
             if isinstance(opt, (int, np.integer)):
-                task = self._task_list[int(opt)]
+                task = self._task_source[int(opt)]
             else:
-                ids = [t.task_id for t in self._task_list] if not isinstance(self._task_list, T.TaskSet) else self._task_list.ids
-                task = self._task_list[ids.index(str(opt))]
+                ids = [t.task_id for t in self._task_source] if not isinstance(self._task_source, T.TaskSet) else self._task_source.ids
+                task = self._task_source[ids.index(str(opt))]
         elif opt is not None:
-            task = T.generate_task(self._gen_config, int(opt))
-        elif self._task_list is not None:
+            task = T.generate_task(self._task_config, int(opt))
+        elif self._task_source is not None:
             for _ in range(1000):
-                task = self._task_list[int(self.np_random.integers(len(self._task_list)))]
+                task = self._task_source[int(self.np_random.integers(len(self._task_source)))]
                 if not (self.exclude_symmetric and task.symmetry):
                     break
             else:
                 raise TaskError("exclude_symmetric=True but every task drawn had a symmetry annotation")
         else:
             for _ in range(1000):
-                task = T.generate_task(self._gen_config, self._next_generated_seed())
+                task = T.generate_task(self._task_config, self._next_generated_seed())
                 if not (self.exclude_symmetric and task.symmetry):
                     break
             else:
@@ -203,7 +222,7 @@ class GizmoPlacementEnv(gym.Env):
         """Task seed for the next generated task. Consecutive resets walk through the targets of one scene
         (``targets_per_scene`` tasks share a scene, which the generator caches), so a reset usually costs
         a few milliseconds instead of a new scene; the scene block is drawn from ``np_random``."""
-        tps = int(getattr(self._gen_config, "targets_per_scene", 1))
+        tps = int(getattr(self._task_config, "targets_per_scene", 1))
         if self._gen_index % tps == 0:
             self._gen_block = int(self.np_random.integers((2**31 - 1) // tps))
         seed = self._gen_block * tps + self._gen_index % tps
@@ -234,7 +253,23 @@ class GizmoPlacementEnv(gym.Env):
         return self._scorer.evaluate(self._ep.state if state is None else state)
 
     # ------------------------------------------------------------------ gym API
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        """Start an episode: draw a task, set the pose to its ``x0`` and render the first observation.
+
+        Args:
+            seed: seeds ``np_random`` (the task draw and the initializer's ``x0``); the same seed gives the
+                same episode. A seeded reset also restarts the walk through generated scenes.
+            options: ``{"task": t}`` picks the task: a ``Task``; an index or task id of ``task_source``; or,
+                when tasks are generated, a generator seed. Without it a task is drawn from ``np_random``.
+
+        Returns:
+            ``(observation, info)``: the observation dict (``images``, ``image_valid``, ``prompt``) and the
+            info dict of ``step`` with ``turn == 0`` and ``action.name`` None.
+
+        Raises:
+            TaskError: ``exclude_symmetric`` is set and 1000 draws in a row were symmetric.
+            IndexError, ValueError: ``options["task"]`` is not an index / task id of ``task_source``.
+        """
         super().reset(seed=seed)
         if seed is not None:
             self._gen_index = 0  # a seeded reset starts a fresh scene block: same seed, same tasks
@@ -243,7 +278,26 @@ class GizmoPlacementEnv(gym.Env):
         obs = self._observe()
         return obs, self._info(None, True, None)
 
-    def step(self, action: str):
+    def step(self, action: str) -> tuple[dict, float, bool, bool, dict]:
+        """Apply one action text and render the next observation.
+
+        Any string is accepted: text the grammar rejects (or an update the pose bounds refuse) is an invalid
+        action, reported in ``info["action"]``; it ends the episode under ``invalid_action="terminate"``
+        and leaves the state unchanged under ``"reject"``. Either way the episode's final reward is 0.
+
+        Args:
+            action: one XML action (``update_pose``, ``permute_axis``, ``switch_obs`` or ``stop``).
+
+        Returns:
+            ``(observation, reward, terminated, truncated, info)``. ``reward`` is 0 until the episode ends,
+            then the quantized reward of Eq. 7 (``gizmo_gym.rewards.quantized_reward``). ``terminated``: a
+            ``stop`` or, under ``terminate``, an invalid action; ``truncated``: the turn budget is spent.
+            ``info`` holds ``pose``, ``metrics``, ``levels``, ``action``, ``turn``, ``turns_left``, ``mode``,
+            ``task_id``, ``initializer`` and ``captions`` (docs/env.md).
+
+        Raises:
+            RuntimeError: ``reset`` was not called, or the episode has already ended.
+        """
         if self._ep is None:
             raise RuntimeError("call reset() before step()")
         if self._ep.done:
@@ -322,19 +376,23 @@ class GizmoPlacementEnv(gym.Env):
         return obs
 
     def render(self):
+        """The current observation's images as one composite (rows of four, captions drawn in).
+
+        Returns:
+            A ``(rows * image_size, min(4, n) * image_size, 3)`` uint8 array of the ``n`` images of the last
+            observation, the empty cells of the last row gray (32); ``None`` unless ``render_mode`` is
+            ``"rgb_array"`` and ``reset`` has been called.
+        """
         if self.render_mode != "rgb_array" or self._last_obs is None:
             return None
-        imgs = self._last_obs["images"][: len(self._last_captions)]  # captions are drawn in by the renderer
-        cols = min(4, len(imgs))
-        rows = -(-len(imgs) // cols)
-        S = self.image_size
-        canvas = np.full((rows * S, cols * S, 3), 32, np.uint8)
-        for i, im in enumerate(imgs):
-            r, c = divmod(i, cols)
-            canvas[r * S : (r + 1) * S, c * S : (c + 1) * S] = im
-        return canvas
+        from gizmo_gym.render.tiling import tile_images
 
-    def close(self):
+        imgs = self._last_obs["images"][: len(self._last_captions)]  # captions are drawn in by the renderer
+        return tile_images(imgs, per_row=4, fill=32)
+
+    def close(self) -> None:
+        """Release the renderer's GL resources (the process's EGL context stays for other envs). The env
+        can be reset again afterwards; closing twice is harmless."""
         if self._renderer is not None:
             self._renderer.release()
             self._renderer = None
@@ -345,6 +403,11 @@ class GizmoPlacementEnv(gym.Env):
     def state(self) -> PoseState:
         """The current pose (read-only; change it only through ``step``)."""
         return self._ep.state
+
+
+def _plain(value):
+    """A NumPy scalar as the Python ``int`` / ``bool`` it holds (option values may come from arrays)."""
+    return value.item() if isinstance(value, np.generic) else value
 
 
 def _ascii(s: str) -> str:

@@ -21,7 +21,12 @@ from typing import NamedTuple
 
 from gizmo_gym.errors import ConfigError
 
-__all__ = ["Shard", "parse_shard", "shard_arg"]
+__all__ = ["SEED_STRIDE", "Shard", "parse_shard", "shard_arg"]
+
+SEED_STRIDE = 1_000_003
+"""Prime stride between the seed streams of master seeds: work unit ``i`` of master seed ``s`` uses seed
+``s * SEED_STRIDE + i`` (expert conversations; GRPO's replacement tasks start at ``(s + 1) * SEED_STRIDE``),
+so two master seeds draw the same unit seeds only beyond a million units."""
 
 
 class Shard(NamedTuple):

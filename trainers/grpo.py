@@ -38,6 +38,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from gizmo_gym.sharding import SEED_STRIDE
 from trainers.config import ConfigError, load_config, to_dict
 from trainers.sft import LoraSettings, apply_overrides, latest_checkpoint, set_torch_threads
 
@@ -260,7 +261,7 @@ def _trainer_class():
         def _next_fresh_seed(self) -> int:
             # Replacement tasks for rejected groups: a seed stream disjoint from the dataset's task seeds.
             self._fresh_seed += 1
-            return 1_000_003 * (self.run.seed + 1) + self._fresh_seed
+            return SEED_STRIDE * (self.run.seed + 1) + self._fresh_seed
 
         def _generate_turn(self, rollouts: list[_Rollout]):
             cap = self.run.max_new_tokens_per_turn

@@ -2,7 +2,8 @@
 # labelled with the full remaining correction or stop.
 num: 2000
 seed: 0
-image_size: 448
+env:
+  image_size: 448
 inject: true
 history: none
 shard_size: 32

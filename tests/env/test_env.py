@@ -1,7 +1,10 @@
 """GizmoPlacement-v0 behaves like a first-class Gymnasium env and implements the paper's loop exactly."""
 
+import dataclasses
 import gc
 import json
+import subprocess
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -13,6 +16,7 @@ import gizmo_gym  # noqa: F401  (registers the env)
 from expert.policy import ExpertPolicy
 from gizmo_gym.conversation import build_conversation, observation_images
 from gizmo_gym.env import GizmoPlacementEnv
+from gizmo_gym.errors import ConfigError
 from gizmo_gym.rewards import MAX_REWARD
 
 S = 96  # small images keep the tests fast
@@ -54,6 +58,66 @@ def test_registered_and_default_make_works():
     assert info["turns_left"] == 12 and env.unwrapped.invalid_action == "terminate"
     assert env.observation_space.contains(obs)
     env.close()
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(num_views=5), r"env\.num_views: expected an integer from 1 to 4, got 5"),
+    (dict(num_views=2.0), r"env\.num_views: expected an integer from 1 to 4, got 2\.0"),  # not silently truncated
+    (dict(aux_views=-1), r"env\.aux_views: expected an integer from 0 to 8, got -1"),
+    (dict(image_size=16), r"env\.image_size: expected an integer from 32 to 2048, got 16"),
+    (dict(max_turns=0), r"env\.max_turns: expected an integer >= 1, got 0"),
+    (dict(asset_points=8), r"env\.asset_points: expected an integer from 16 to 1000000, got 8"),
+    (dict(ortho="no"), r"env\.ortho: expected true or false, got 'no'"),
+    (dict(invalid_action="ignore"), r"env\.invalid_action: expected one of \['terminate', 'reject'\], got 'ignore'"),
+    (dict(initializer="sideways"), r"env\.initializer: expected one of .*'boxer'.* or null, got 'sideways'"),
+    (dict(render_mode="human"), r"render_mode: expected None or 'rgb_array', got 'human'"),
+])
+def test_options_are_checked_by_the_one_env_config(tasks, kw, match):
+    with pytest.raises(ConfigError, match=match) as err:
+        GizmoPlacementEnv(tasks=tasks, **kw)
+    assert isinstance(err.value, ValueError)
+    if "render_mode" not in kw:  # gym.make answers render_mode="human" with its HumanRendering wrapper
+        with pytest.raises(ConfigError, match=match):
+            gym.make("GizmoPlacement-v0", tasks=tasks, **kw)
+
+
+def test_numpy_scalar_options_are_accepted(tasks):
+    env = GizmoPlacementEnv(tasks=tasks, image_size=np.int64(S), num_views=np.int32(1), ortho=np.bool_(False))
+    obs, _ = env.reset(seed=0)
+    # no orthographic views: the capture and its overlay, in a space of max(2, 2 + 6) = 8 images
+    assert type(env.image_size) is int and obs["images"].shape == (8, S, S, 3) and obs["image_valid"].sum() == 2
+    env.close()
+
+
+def test_task_source_and_task_config_are_public_and_read_only(tasks):
+    from gizmo_gym.tasks import default_config, generate_task
+
+    given = list(tasks)
+    env = make(given)
+    assert env.task_source == tuple(tasks) and env.num_tasks == 2 and env.task_config is None
+    given.append(tasks[0])  # the env keeps its own copy of the sequence
+    assert env.num_tasks == 2
+    for name in ("task_source", "task_config", "num_tasks"):
+        with pytest.raises(AttributeError):
+            setattr(env, name, None)
+    env.reset(options={"task": 1})
+    assert env.task.task_id == env.task_source[1].task_id == tasks[1].task_id
+    env.close()
+    gen = gym.make("GizmoPlacement-v0", image_size=S, initializer="boxer").unwrapped
+    assert gen.task_source is None and gen.num_tasks is None
+    assert gen.task_config == dataclasses.replace(default_config(), initializer="boxer")
+    gen.reset(seed=0, options={"task": 7})  # a generator seed: the task generate_task(task_config, 7)
+    assert gen.task.task_id == generate_task(gen.task_config, 7).task_id
+    gen.close()
+
+
+def test_package_offers_env_config_and_make_env_on_first_use():
+    code = ("import sys, gizmo_gym; loaded = 'gizmo_gym.env_config' in sys.modules; "
+            "from gizmo_gym import EnvConfig, make_env; import gizmo_gym.env_config as m; "
+            "print(loaded, EnvConfig is m.EnvConfig, make_env is m.make_env, {'EnvConfig', 'make_env'} <= set(dir(gizmo_gym)), "
+            "'env' in dir(gizmo_gym), sorted(k for k in sys.modules if k.startswith('gizmo_gym')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "True", "True", "True", "False", "['gizmo_gym',", "'gizmo_gym.env_config',", "'gizmo_gym.errors']"]
 
 
 def test_check_env(tasks):

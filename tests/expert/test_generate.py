@@ -6,14 +6,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from expert.generate import DataConfig, _make_env, _task_for, generate, load_conversations, write_preview
+from expert.data_config import conversation_seed
+from expert.generate import DataConfig, generate, load_conversations, main, write_preview
+from expert.rollout import conversation_task
 from gizmo_gym.actions import parse_action
+from gizmo_gym.env_config import EnvConfig, make_env
+from gizmo_gym.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
-def tiny_cfg(**kw):
-    base = dict(num=4, seed=3, image_size=64, shard_size=2, inject_prob=0.9, workers=1)
+def tiny_cfg(env=None, **kw):
+    base = dict(num=4, seed=3, shard_size=2, inject_prob=0.9, workers=1)
     base.update(kw)
-    return DataConfig(**base)
+    return DataConfig(env=env or EnvConfig(image_size=64), **base)
 
 
 @pytest.fixture(scope="module")
@@ -52,9 +58,9 @@ def test_format_and_flags(generated):
 
 def test_replay_reproduces_stored_metrics_exactly(generated):
     cfg, out, ds = generated
-    env = _make_env(cfg)
+    env = make_env(cfg.env)
     for row in ds.select(range(2)):
-        task = _task_for(env, cfg, row["index"])
+        task = conversation_task(env, cfg, row["index"])
         obs, info = env.reset(seed=row["seed"], options={"task": task})
         got = [info["metrics"]]
         for a in row["actions"]:
@@ -107,11 +113,87 @@ def test_preview_html(generated, tmp_path):
     assert page.count("<img") >= 4 and "injected error" in page and "<update_pose>" in page.replace("&lt;", "<").replace("&gt;", ">")
 
 
-def test_bad_config_rejected(tmp_path):
+def test_conversation_seeds_follow_the_master_seed(generated):
+    cfg, out, ds = generated
+    # conversation i of master seed 3 uses seed 3 * 1_000_003 + i (gizmo_gym.sharding.SEED_STRIDE)
+    assert ds["index"] == list(range(cfg.num))
+    assert ds["seed"] == [3_000_009 + i for i in range(cfg.num)] == [conversation_seed(cfg, i) for i in range(cfg.num)]
+    assert conversation_seed(DataConfig(seed=3000), 5) == 852_525_358  # (3000 * 1_000_003 + 5) mod (2**31 - 1)
+
+
+def test_tasks_from_a_directory_are_cycled_in_order_with_fresh_initial_poses(tmp_path):
+    from gizmo_gym.tasks import default_config, generate_task, initial_pose_for_task, save_task, task_path
+
+    src = [generate_task(default_config(), s) for s in (0, 1)]
+    for t in src:
+        save_task(t, task_path(tmp_path, t.task_id))
+    cfg = DataConfig(env=EnvConfig(tasks=str(tmp_path), image_size=32), seed=5, initializers=("boxer", "sam3d", "random"))
+    env = make_env(cfg.env)
+    assert env.unwrapped.num_tasks == 2 and env.unwrapped.task_config is None
+    ids = sorted(t.task_id for t in src)
+    got = [conversation_task(env, cfg, i) for i in range(4)]
+    assert [t.task_id for t in got] == [ids[0], ids[1], ids[0], ids[1]]
+    assert [t.initializer for t in got] == ["boxer", "sam3d", "random", "boxer"]
+    for i, t in enumerate(got):
+        stored = env.unwrapped.task_source[i % 2]
+        want = initial_pose_for_task(stored, t.initializer, np.random.default_rng(conversation_seed(cfg, i)))
+        assert np.array_equal(t.initial.rotation, want.rotation) and np.array_equal(t.initial.center, want.center)
+        assert np.array_equal(t.target.rotation, stored.target.rotation)
+    env.close()
+
+
+def test_a_second_run_in_one_process_uses_its_own_env_options(generated, tmp_path):
+    generate(tiny_cfg(env=EnvConfig(image_size=32, ortho=False), num=1, shard_size=1), tmp_path, progress=False)
+    row = load_conversations(tmp_path)[0]
+    first_user = next(m for m in row["messages"] if m["role"] == "user")
+    # 32 px, and no orthographic views: the first observation is the capture and its overlay only
+    assert row["images"][0].size == (32, 32) and sum(p["type"] == "image" for p in first_user["content"]) == 2
+
+
+def test_data_configs_nest_the_env_options():
+    tiny = DataConfig.from_yaml(ROOT / "configs/data/tiny.yaml")
+    assert tiny.env == EnvConfig(image_size=112, max_turns=12, num_views=1, ortho=True)
+    assert (tiny.num, tiny.shard_size, tiny.history, tiny.inject_prob) == (8, 4, "full", 0.35)
+    default = DataConfig.from_yaml(ROOT / "configs/data/default.yaml")
+    assert default.env == EnvConfig(image_size=448) and (default.num, default.shard_size, default.workers) == (2000, 32, 2)
+    no_context = DataConfig.from_yaml(ROOT / "configs/data/no_context.yaml")
+    assert no_context.history == "none" and no_context.env == EnvConfig(image_size=448)
+
+
+@pytest.mark.parametrize("text, match", [
+    ("num: 2\nhistroy: full\n", "unknown config key.*histroy"),
+    ("image_size: 64\n", "unknown config key.*image_size"),  # env options live under env:
+    ("env:\n  num_views: 5\n", r"env\.num_views: expected an integer from 1 to 4, got 5"),
+    ("env:\n  imagesize: 64\n", r"env\.imagesize"),
+    ("env:\n  initializer: boxer\n", r"env\.initializer: must be null"),
+    ("env:\n  exclude_symmetric: true\n", r"env\.exclude_symmetric: must be false"),
+    ("initializers: [boxer, sideways]\n", r"initializers: expected a non-empty list"),
+    ("initializers: []\n", r"initializers: expected a non-empty list"),
+    ("history: some\n", r"history: expected one of \['full', 'none'\], got 'some'"),
+    ("image_format: webp\n", r"image_format: expected one of"),
+    ("shard_size: 0\n", r"shard_size: expected an integer >= 1, got 0"),
+])
+def test_bad_config_rejected_naming_the_file_and_the_field(tmp_path, text, match):
     p = tmp_path / "c.yaml"
-    p.write_text("num: 2\nhistroy: full\n")
-    with pytest.raises(ValueError, match="histroy"):
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=match) as err:
         DataConfig.from_yaml(p)
+    assert str(err.value).startswith(f"{p}: ") and isinstance(err.value, ValueError)
+
+
+def test_cli_writes_its_shard_and_reports_bad_values_as_usage_errors(generated, tmp_path, capsys):
+    cfg, out, ds = generated
+    conf = tmp_path / "data.yaml"
+    conf.write_text("seed: 3\nshard_size: 2\ninject_prob: 0.9\nenv:\n  image_size: 64\n")
+    assert main(["--config", str(conf), "--num", "4", "--out", str(tmp_path / "o"), "--shard", "1/2", "--no-progress"]) == 0
+    assert [p.name for p in (tmp_path / "o" / "data").iterdir()] == ["shard-00001.parquet"]
+    assert load_conversations(tmp_path / "o")["metrics"] == ds["metrics"][2:]
+    for args, message in ((["--shard", "2/2"], "--shard: expected I/N with N >= 1 and 0 <= I < N, got '2/2'"),
+                          (["--num", "-1"], "num: expected an integer >= 0, got -1")):
+        with pytest.raises(SystemExit) as exit_:
+            main(["--config", str(conf), "--out", str(tmp_path / "bad")] + args)
+        assert exit_.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
 
 
 @pytest.mark.slow

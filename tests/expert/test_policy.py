@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from expert.inject import PERMUTATION_ERRORS, UPDATE_ERRORS, InjectingExpert, InjectionConfig, corrupt_update, simulate_expert
-from expert.policy import PRECISION, ExpertPolicy, nearest_symmetric_target
+from expert.policy import PRECISION, ExpertPolicy, active_dimensions, nearest_symmetric_target
 from gizmo_gym.actions import UpdatePose, apply_action, parse_action
 from gizmo_gym.metrics import add_sb, box_giou_3d, diameter, rotation_error_deg
 from gizmo_gym.pose import PoseState, transform_points
@@ -86,6 +86,14 @@ def test_expert_stops_only_when_no_dimension_is_active():
     assert ExpertPolicy().act(almost, tgt, 5) == "<stop>{}</stop>"
     off = PoseState(center=[PRECISION * 1.1, 0, 0], rotation=np.eye(3), size=[1, 1, 1])
     assert parse_action(ExpertPolicy().act(off, tgt, 5)).translate == {"x": -0.01}  # moves back by 0.01 sizes
+
+
+def test_active_dimensions_are_the_residuals_that_do_not_print_as_zero():
+    res = {"rotate": {"z": 0.0049, "x": -0.005, "y": 12.0}, "translate": {"x": -0.0049, "y": -0.3, "z": 0.0},
+           "scale": {"x": 0.005, "y": 0.0, "z": -0.0051}}
+    assert active_dimensions(res) == [("rotate", "x", -0.005), ("rotate", "y", 12.0), ("translate", "y", -0.3),
+                                      ("scale", "x", 0.005), ("scale", "z", -0.0051)]
+    assert active_dimensions({"rotate": {"z": 0.0049}, "translate": {}, "scale": {"x": -0.0049}}) == []
 
 
 def test_symmetric_target_nearest_to_current_pose():

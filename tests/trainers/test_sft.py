@@ -165,8 +165,9 @@ def test_sft_trains_on_expert_generated_conversations(tiny_vlm_dir, tmp_path):
     """The real data path: a few ``expert.generate`` conversations (with injected turns) load, their injected
     turns get no loss, and a couple of SFT steps run on them."""
     from expert.generate import DataConfig, generate
+    from gizmo_gym.env_config import EnvConfig
 
-    cfg = DataConfig(num=4, seed=0, image_size=56, max_turns=4, ortho=False, inject=True, inject_prob=0.6,
+    cfg = DataConfig(env=EnvConfig(image_size=56, max_turns=4, ortho=False), num=4, seed=0, inject=True, inject_prob=0.6,
                      shard_size=4, image_format="jpeg", workers=1)
     generate(cfg, tmp_path / "expert", progress=False)
     from trainers.sft import load_dataset_dir

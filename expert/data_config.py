@@ -1,0 +1,107 @@
+"""``DataConfig``: the options of ``python -m expert.generate`` (``configs/data/*.yaml``).
+
+The env's options are one nested :class:`gizmo_gym.env_config.EnvConfig` under ``env:``; the other fields
+say which conversations to write and how.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+from gizmo_gym.env_config import EnvConfig
+from gizmo_gym.errors import ConfigError
+from gizmo_gym.sharding import SEED_STRIDE
+
+__all__ = ["DataConfig", "HISTORY_MODES", "IMAGE_FORMATS", "conversation_seed"]
+
+HISTORY_MODES = ("full", "none")
+IMAGE_FORMATS = ("png", "jpeg")
+
+
+@dataclass
+class DataConfig:
+    """Configuration of ``python -m expert.generate`` (YAML keys = field names; ``env:`` a mapping).
+
+    Attributes:
+        env: the env's options (``gizmo_gym.env_config.EnvConfig``): ``tasks`` (a directory of task files,
+            cycled in order) or ``task_config`` (a ``TaskGenConfig`` YAML; tasks generated per
+            conversation; both None = the embedded default), ``max_turns``, ``num_views``, ``aux_views``,
+            ``ortho``, ``image_size``, ... ``env.initializer`` must stay null (``initializers`` picks it per
+            conversation) and ``env.exclude_symmetric`` false (conversation ``i`` always gets task ``i``).
+        initializers: initial-pose distributions, cycled over conversations.
+        num: number of conversations (``--num`` overrides).
+        seed: master seed; conversation ``i`` uses seed ``seed * SEED_STRIDE + i`` (``conversation_seed``).
+        inject: enable DART error injection.
+        inject_prob, inject_max: injection probability per eligible turn and cap per trajectory.
+        history: ``"full"`` (one multi-turn conversation per trajectory) or ``"none"`` (each turn its own
+            example: current observation only, target = the full remaining correction or ``stop``).
+        max_image_turns: keep images of only the last N turns in each conversation (None = all).
+        shard_size: conversations per Parquet shard.
+        image_format: ``"png"`` (lossless, compress level 1) or ``"jpeg"`` (quality 95, ~10x faster).
+        workers: worker processes (``--workers`` overrides).
+    """
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    initializers: tuple[str, ...] = ("random", "boxer", "any6d", "sam3d")
+    num: int = 64
+    seed: int = 0
+    inject: bool = True
+    inject_prob: float = 0.35
+    inject_max: int = 3
+    history: str = "full"
+    max_image_turns: int | None = None
+    shard_size: int = 16
+    image_format: str = "png"
+    workers: int = 1
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike) -> "DataConfig":
+        """Load and validate a config.
+
+        Raises:
+            ConfigError: an unknown key, a mistyped value or a value outside its range; the message starts
+                with the file's path.
+        """
+        from gizmo_gym.config import load_config
+
+        cfg = load_config(path, cls)
+        try:
+            return cfg.validate()
+        except ConfigError as e:
+            raise ConfigError(f"{path}: {e}") from None
+
+    def validate(self) -> "DataConfig":
+        """Check every field (the env's through ``EnvConfig.validate``); return ``self``.
+
+        Raises:
+            ConfigError: naming the field and what is allowed.
+        """
+        from gizmo_gym.tasks.initializers import INITIALIZERS
+
+        if not isinstance(self.env, EnvConfig):
+            raise ConfigError(f"env: expected an EnvConfig, got {type(self.env).__name__}")
+        self.env.validate()
+        if self.env.initializer is not None:
+            raise ConfigError(f"env.initializer: must be null for expert data (the initializers field picks one per "
+                              f"conversation), got {self.env.initializer!r}")
+        if self.env.exclude_symmetric:
+            raise ConfigError("env.exclude_symmetric: must be false for expert data (conversation i always gets task i)")
+        bad = [i for i in self.initializers if i not in INITIALIZERS]
+        if not self.initializers or bad:
+            raise ConfigError(f"initializers: expected a non-empty list of {list(INITIALIZERS)}, got {list(self.initializers)}")
+        if self.history not in HISTORY_MODES:
+            raise ConfigError(f"history: expected one of {list(HISTORY_MODES)}, got {self.history!r}")
+        if self.image_format not in IMAGE_FORMATS:
+            raise ConfigError(f"image_format: expected one of {list(IMAGE_FORMATS)}, got {self.image_format!r}")
+        if self.shard_size < 1:
+            raise ConfigError(f"shard_size: expected an integer >= 1, got {self.shard_size!r}")
+        if self.num < 0:
+            raise ConfigError(f"num: expected an integer >= 0, got {self.num!r}")
+        return self
+
+
+def conversation_seed(cfg: DataConfig, i: int) -> int:
+    """Seed of conversation ``i`` (its task, initial pose, injections and env reset): ``(seed * SEED_STRIDE
+    + i) mod (2**31 - 1)``."""
+    return (cfg.seed * SEED_STRIDE + i) % (2**31 - 1)
