@@ -4,6 +4,8 @@
     python benchmarks/tasks.py generate --num 1000 --workers 2 --config configs/tasks/mixed.yaml
     python benchmarks/tasks.py figures --out docs/img/tasks  # example captures for docs/tasks.md
 
+(or ``python -m benchmarks.tasks ...``).
+
 ``timing`` measures, interleaved in one process (the machine is noisy), a task whose scene is new, a task
 of the cached scene, and two baselines: rendering one capture frame of a scene (``render_rgbd`` at the
 config's resolution) and reading one saved task back (``load_task``). It prints the medians and the
@@ -26,8 +28,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _first_frame(scene, cfg):
+    """The meshes and camera of a generated scene's first capture frame, as the scene simulator renders it."""
+    from gizmo_gym.render import Camera
+    from gizmo_gym.tasks.simulate import CAMERA_FAR_M, CAMERA_NEAR_M, layout_meshes
+
+    cam = Camera(scene.K, scene.poses[0], cfg.width, cfg.height, near=CAMERA_NEAR_M, far=CAMERA_FAR_M)
+    return layout_meshes(scene.layout), cam
+
+
 def timing(repeats: int) -> None:
-    from gizmo_gym.render import Camera, MeshInstance, render_rgbd
+    from gizmo_gym.render import render_rgbd
     from gizmo_gym.tasks import generate as g
     from gizmo_gym.tasks.format import load_task, save_task
 
@@ -35,9 +46,7 @@ def timing(repeats: int) -> None:
     first = g.generate_task(cfg, 0)  # context, meshes
     scene = g.generate_scene(cfg, 0)
     lay = scene.layout
-    meshes = [MeshInstance(o.world_vertices(), o.canonical.faces, o.colors) for o in lay.objects]
-    meshes += [MeshInstance(m.vertices, m.faces, c) for m, c in lay.static]
-    cam = Camera(scene.K, scene.poses[0], cfg.width, cfg.height, near=0.05, far=20.0)
+    meshes, cam = _first_frame(scene, cfg)
     fresh, cached, render, load = [], [], [], []
 
     def clock(fn, out):
@@ -103,7 +112,7 @@ def _depth_vis(depth, lo=None, hi=None) -> np.ndarray:
 def figures(out: Path) -> None:
     from PIL import Image
 
-    from gizmo_gym.render import Camera, render_rgbd
+    from gizmo_gym.render import render_rgbd
     from gizmo_gym.tasks import generate as g
     from gizmo_gym.tasks.capture import DepthNoise, apply_depth_noise
     from gizmo_gym.tasks.real import default_ycbv_root, load_ycbv_tasks
@@ -117,12 +126,8 @@ def figures(out: Path) -> None:
         print(f"{fam}: {t.task_id} '{t.referring_text}' mismatch={t.mismatch}")
     # noise model: exact vs noisy depth of one frame
     scene = g.generate_scene(cfg, 0)
-    from gizmo_gym.render import MeshInstance
-
     lay = scene.layout
-    meshes = [MeshInstance(o.world_vertices(), o.canonical.faces, o.colors) for o in lay.objects]
-    meshes += [MeshInstance(m.vertices, m.faces, c) for m, c in lay.static]
-    cam = Camera(scene.K, scene.poses[0], cfg.width, cfg.height, near=0.05, far=20.0)
+    meshes, cam = _first_frame(scene, cfg)
     _, exact, _ = render_rgbd(meshes, cam, light_dir=lay.light_dir, ambient=lay.ambient)
     noisy = apply_depth_noise(exact, scene.K, np.random.default_rng(0), DepthNoise())
     v = exact > 0
@@ -136,11 +141,9 @@ def figures(out: Path) -> None:
     if (default_ycbv_root() / "data").is_dir():
         tasks = load_ycbv_tasks()
         t = tasks[0]
-        from gizmo_gym.pose import transform_points
         from gizmo_gym.tasks.capture import project_points
 
         img = _overlay(t.frames[0], color=(0, 120, 255))
-        uv, _ = project_points(t.object_points.astype(np.float64), t.frames[0].K, t.frames[0].cam_to_world)
         for tt in tasks[:3]:
             uv, _ = project_points(tt.object_points.astype(np.float64), tt.frames[0].K, tt.frames[0].cam_to_world)
             px = np.rint(uv).astype(int)

@@ -1,9 +1,9 @@
 """Synthetic posed RGB-D captures with ground truth, for scoring the upstream loop.
 
 A scene is laid out by ``gizmo_gym.tasks.scenes.build_layout`` (procedural furniture, YCB objects resting
-on support surfaces), captured along a handheld-like orbit (``gizmo_gym.tasks.capture.orbit_trajectory``)
-and rendered with ``gizmo_gym.render.render_rgbd``; the depth goes through the project's sensor model
-(``apply_depth_noise``). The one thing added here is the camera's *speed profile*: a person scanning a
+on support surfaces), and captured along a handheld-like orbit (``gizmo_gym.tasks.capture.orbit_trajectory``)
+by the project's scene simulator ``gizmo_gym.tasks.simulate.simulate_capture`` (render, depth-noise model,
+fusion), as synthetic tasks are. The one thing added here is the camera's *speed profile*: a person scanning a
 scene lingers on some parts and sweeps quickly past others, so frames are taken from a dense orbit at
 the times ``t(u) = u + a sin(2 pi k u) / (2 pi k)`` (``u`` uniform in [0, 1]); the angular speed then varies
 between ``1 - a`` and ``1 + a`` times its mean, ``k`` times over the sequence. ``a = 0`` is the uniform orbit.
@@ -11,7 +11,7 @@ between ``1 - a`` and ``1 + a`` times its mean, ``k`` times over the sequence. `
 ``synthetic_capture(config, scene_index)`` returns a ``SyntheticCapture``: the ``PosedCapture`` (colour,
 noisy depth), the fused scene cloud, the per-frame instance ids (``-1`` off the objects), and one
 ``GroundTruthObject`` (category = ``ycb_category``, box = the true pose) plus the true world mesh per object.
-A layout whose orbit passes behind a wall (a frame that shows no object) is redrawn. Deterministic in ``(config, scene_index)``. Imports numpy and ``gizmo_gym`` (tasks, render).
+A layout whose orbit passes behind a wall (a frame that shows no object) is redrawn. Deterministic in ``(config, scene_index)``. Imports numpy and ``gizmo_gym.tasks``.
 """
 
 from __future__ import annotations
@@ -20,14 +20,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gizmo_gym.tasks.capture import DepthNoise, apply_depth_noise, fuse_frames, intrinsics, orbit_trajectory
+from gizmo_gym.tasks.capture import DepthNoise, intrinsics, orbit_trajectory
 from gizmo_gym.tasks.meshes import ycb_category, ycb_display_name
-from gizmo_gym.tasks.scenes import FAMILIES, build_layout
+from gizmo_gym.tasks.scenes import FAMILIES, SceneLayout, build_layout
+from gizmo_gym.tasks.simulate import simulate_capture
 from upstream.capture import PosedCapture
 from upstream.detectors import GroundTruthObject
 from upstream.errors import CaptureError
 
-__all__ = ["SyntheticCaptureConfig", "SyntheticCapture", "synthetic_capture", "speed_profile_times"]
+__all__ = ["SyntheticCaptureConfig", "SyntheticCapture", "synthetic_capture", "speed_profile_times", "speed_profile_poses"]
 
 #: A small pool of well-known YCB shapes (6-30 cm) for fast scenes.
 DEFAULT_POOL = ("002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can",
@@ -135,48 +136,39 @@ def speed_profile_times(n: int, variation: float, cycles: int) -> np.ndarray:
     return np.clip(u + variation * np.sin(w * u) / w, 0.0, 1.0)
 
 
+def speed_profile_poses(layout: SceneLayout, config: SyntheticCaptureConfig, rng: np.random.Generator) -> list[np.ndarray]:
+    """``config.num_frames`` camera poses: the layout's orbit sampled ``dense_factor`` times more densely,
+    then picked at the speed profile's times (nearest dense pose)."""
+    n_dense = config.num_frames * config.dense_factor
+    dense = orbit_trajectory(layout.focus, layout.radius, layout.elevation_deg, n_dense, rng, arc_deg=layout.arc_deg)
+    times = speed_profile_times(config.num_frames, config.speed_variation, config.speed_cycles)
+    return [dense[i] for i in np.floor(times * (n_dense - 1) + 0.5).astype(int)]
+
+
 def synthetic_capture(config: SyntheticCaptureConfig, scene_index: int) -> SyntheticCapture:
     """Lay out, capture and render synthetic scene ``scene_index`` (see the module docstring)."""
-    from gizmo_gym.render import Camera, MeshInstance, render_rgbd
-
     if int(scene_index) < 0:
         raise CaptureError(f"scene_index must be >= 0, got {scene_index}")
     family = config.families[int(scene_index) % len(config.families)]
     k = intrinsics(config.width, config.height, config.hfov_deg)
-    best = None
     for attempt in range(config.max_attempts):
         rng = np.random.default_rng([config.base_seed, int(scene_index), attempt])
         n_obj = int(rng.integers(config.objects_per_scene[0], config.objects_per_scene[1] + 1))
         layout = build_layout(family, rng, list(config.object_names), n_obj, dup_prob=config.near_duplicate_prob)
-        meshes = [MeshInstance(o.world_vertices(), o.canonical.faces, o.colors) for o in layout.objects]
-        meshes += [MeshInstance(m.vertices, m.faces, c) for m, c in layout.static]
-        n_dense = config.num_frames * config.dense_factor
-        dense = orbit_trajectory(layout.focus, layout.radius, layout.elevation_deg, n_dense, rng, arc_deg=layout.arc_deg)
-        times = speed_profile_times(config.num_frames, config.speed_variation, config.speed_cycles)
-        poses = [dense[i] for i in np.floor(times * (n_dense - 1) + 0.5).astype(int)]
-        rgbs, depths, ids = [], [], []
-        n = len(layout.objects)
-        for c2w in poses:
-            cam = Camera(k, c2w, config.width, config.height, near=0.05, far=20.0)
-            rgb, depth, lab = render_rgbd(meshes, cam, light_dir=layout.light_dir, ambient=layout.ambient)
-            lab = np.where((lab >= 0) & (lab < n), lab, -1).astype(np.int32)
-            if np.bincount(lab[lab >= 0], minlength=n).max(initial=0) < config.min_visible_px:
-                break  # a view of the back of a wall (the orbit starts at a random azimuth): redraw the scene
-            rgbs.append(rgb)
-            depths.append(apply_depth_noise(depth, k, rng, config.depth_noise))
-            ids.append(lab)
-        if len(poses) == len(rgbs):
-            best = (rng, layout, poses, rgbs, depths, ids)
+        poses = speed_profile_poses(layout, config, rng)
+        # a frame that sees no object (the orbit passes behind a wall) returns None: redraw the scene
+        sim = simulate_capture(layout, k, poses, config.width, config.height, rng, depth_noise=config.depth_noise,
+                               voxel_m=config.voxel_m, max_points=config.max_points, min_object_px=config.min_visible_px)
+        if sim is not None:
             break
-    if best is None:
+    else:
         raise CaptureError(f"scene {scene_index}: no attempt of {config.max_attempts} sees an object in every frame; "
                            "raise capture.max_attempts or lower capture.min_visible_px")
-    rng, layout, poses, rgbs, depths, ids = best
-    pts, cols = fuse_frames(depths, rgbs, [k] * len(poses), poses, voxel_m=config.voxel_m,
-                            max_points=config.max_points, rng=rng)
-    capture = PosedCapture(depths=np.stack(depths), intrinsics=k, poses=np.stack(poses), colors=np.stack(rgbs),
+    n = len(layout.objects)
+    ids = np.stack([np.where((lab >= 0) & (lab < n), lab, -1).astype(np.int32) for lab in sim.ids])
+    capture = PosedCapture(depths=np.stack(sim.depths), intrinsics=k, poses=np.stack(sim.poses), colors=np.stack(sim.rgbs),
                            name=f"synthetic-{family}-{int(scene_index):04d}")
     objects = [GroundTruthObject(ycb_category(o.name), o.pose, i) for i, o in enumerate(layout.objects)]
     obj_meshes = [(o.world_vertices(), np.asarray(o.canonical.faces)) for o in layout.objects]
-    return SyntheticCapture(capture, pts, cols, np.stack(ids), objects, obj_meshes, [o.name for o in layout.objects],
+    return SyntheticCapture(capture, sim.points, sim.colors, ids, objects, obj_meshes, [o.name for o in layout.objects],
                             family)

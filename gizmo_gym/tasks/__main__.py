@@ -9,7 +9,8 @@
 the worker count: each depends only on the config and its seed). Seeds are dealt to workers in blocks of
 ``targets_per_scene`` so that a scene is built once. It is resumable: existing task files are skipped (they
 are written atomically) and ``DIR/generation.json`` records the config fingerprint, which must match.
-``--shard I/N`` keeps only every N-th block starting at block I, for spreading over machines.
+``--shard I/N`` (``gizmo_gym.sharding``) keeps only the blocks ``b`` with ``b % N == I``, for spreading over
+machines; a bad value is a one-line error (exit status 2).
 """
 
 from __future__ import annotations
@@ -23,26 +24,16 @@ import time
 from pathlib import Path
 
 from gizmo_gym.errors import GizmoError, TaskError
-
-
-def _parse_shard(text: str | None) -> tuple[int, int]:
-    if not text:
-        return 0, 1
-    try:
-        i, n = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise TaskError(f"--shard: expected I/N, got {text!r}") from None
-    if not (n >= 1 and 0 <= i < n):
-        raise TaskError(f"--shard: expected 0 <= I < N, got {text!r}")
-    return i, n
+from gizmo_gym.sharding import parse_shard
 
 
 def cmd_generate(a) -> int:
     from tqdm import tqdm
 
     from gizmo_gym.tasks.format import task_path
-    from gizmo_gym.tasks.generate import TaskGenConfig, _worker_init, generate_block
+    from gizmo_gym.tasks.generate import TaskGenConfig, generate_block, worker_init
 
+    shard = parse_shard(a.shard, field="--shard")
     cfg = TaskGenConfig.from_yaml(a.config)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -54,16 +45,15 @@ def cmd_generate(a) -> int:
             raise TaskError(f"config: {out} was generated with another config (fingerprint {old.get('fingerprint')}); use a new --out")
     else:
         manifest.write_text(json.dumps(info, indent=1))
-    shard_i, shard_n = _parse_shard(a.shard)
     block = cfg.targets_per_scene
     seeds = range(a.start, a.start + a.num)
     blocks: dict[int, list[int]] = {}
     for s in seeds:
         b = s // block
-        if b % shard_n == shard_i and not task_path(out, f"{cfg.name}-{s:07d}").is_file():
+        if shard.owns(b) and not task_path(out, f"{cfg.name}-{s:07d}").is_file():
             blocks.setdefault(b, []).append(s)
     todo = sum(len(v) for v in blocks.values())
-    total = sum(1 for s in seeds if (s // block) % shard_n == shard_i)
+    total = sum(1 for s in seeds if shard.owns(s // block))
     print(f"generate: {todo} of {total} tasks to do ({total - todo} already there), {a.workers} worker(s), out={out}", file=sys.stderr)
     jobs = [(cfg.to_dict(), str(out), v) for _, v in sorted(blocks.items())]
     t0 = time.perf_counter()
@@ -73,7 +63,7 @@ def cmd_generate(a) -> int:
             bar.update(len(generate_block(job)))
     else:
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the spawned workers
-        with mp.get_context("spawn").Pool(a.workers, initializer=_worker_init) as pool:
+        with mp.get_context("spawn").Pool(a.workers, initializer=worker_init) as pool:
             for res in pool.imap_unordered(generate_block, jobs):
                 bar.update(len(res))
     bar.close()

@@ -35,6 +35,7 @@ __all__ = [
     "backproject",
     "fuse_frames",
     "voxel_downsample",
+    "dilate_mask",
     "look_at",
     "orbit_trajectory",
     "intrinsics",
@@ -158,7 +159,8 @@ def _normals_cos(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return cos
 
 
-def _dilate(m: np.ndarray, r: int) -> np.ndarray:
+def dilate_mask(m: np.ndarray, r: int) -> np.ndarray:
+    """Boolean mask ``m`` grown by ``r`` pixels (4-neighbourhood, ``r`` steps; ``r = 0`` returns a copy)."""
     out = m.copy()
     for _ in range(r):
         o = out.copy()
@@ -189,7 +191,7 @@ def apply_depth_noise(depth: np.ndarray, K: np.ndarray, rng: np.random.Generator
     jump[:, :-1] |= dx > thr[:, :-1]
     jump[1:] |= dy > thr[1:]
     jump[:-1] |= dy > thr[:-1]
-    valid &= ~_dilate(jump, model.edge_dilate_px)
+    valid &= ~dilate_mask(jump, model.edge_dilate_px)
     # 3. grazing angles
     theta = np.rad2deg(np.arccos(np.clip(_normals_cos(z, K), 0, 1)))
     p_miss = np.clip((theta - model.grazing_start_deg) / (model.grazing_full_deg - model.grazing_start_deg), 0, 1)

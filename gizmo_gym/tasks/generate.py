@@ -2,8 +2,8 @@
 
 Pipeline of one scene (shared by ``targets_per_scene`` consecutive task seeds, cached per process):
 layout (``scenes.build_layout``) -> camera trajectory around the focus (``capture.orbit_trajectory``) ->
-``gizmo_gym.render.render_rgbd`` per frame (RGB, exact depth, instance ids) -> the depth-noise model
-(``capture.apply_depth_noise``) -> the scene cloud fused from the noisy depth (``capture.fuse_frames``).
+the scene simulator ``simulate.simulate_capture`` (per frame ``render_rgbd``, then the depth-noise model;
+then the scene cloud fused from the noisy depth).
 
 Per task: one visible target object of the scene, its best-visible frames (mask and 2D box from the
 instance ids), the mismatched asset (``mismatch.make_asset``), the hidden target = the true object's box,
@@ -17,27 +17,37 @@ cache only saves time.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 from collections import OrderedDict
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from gizmo_gym.errors import TaskError
+from gizmo_gym.config import from_dict, load_config
+from gizmo_gym.errors import ConfigError, TaskError
 from gizmo_gym.pose import PoseState
-from gizmo_gym.tasks.capture import DepthNoise, apply_depth_noise, backproject, box_of_mask, fuse_frames, intrinsics, orbit_trajectory, project_points
+from gizmo_gym.tasks.capture import DepthNoise, backproject, box_of_mask, intrinsics, orbit_trajectory, project_points
 from gizmo_gym.tasks.format import Frame, Task
 from gizmo_gym.tasks.initializers import INITIALIZERS, InitializerConfig, make_initial_pose, observed_target_points  # noqa: F401 (re-exported)
 from gizmo_gym.tasks.meshes import COLOR_NAMES, YCB_LICENSE, procedural_colors, sample_surface, ycb_category, ycb_display_name, ycb_symmetry
 from gizmo_gym.tasks.mismatch import MISMATCHES, make_asset
 from gizmo_gym.tasks.scenes import FAMILIES, SceneLayout, build_layout, default_object_pool
+from gizmo_gym.tasks.simulate import simulate_capture
 
-__all__ = ["TaskGenConfig", "default_config", "generate_task", "generate_scene", "observed_target_points", "GENERATOR_VERSION"]
+__all__ = ["TaskGenConfig", "default_config", "generate_task", "generate_scene", "Scene", "generate_block", "worker_init",
+           "observed_target_points", "GENERATOR_VERSION"]
 
 GENERATOR_VERSION = "gizmo_gym.tasks.generate/2"  # 2: canonical frame = tight box
+SCENE_STREAM = 1
+"""Last entry of a scene's seed sequence ``[base_seed, scene_index, attempt, SCENE_STREAM]``."""
+TASK_STREAM = 2
+"""Last entry of a task's own seed sequence ``[base_seed, seed, TASK_STREAM]``: never a scene's stream."""
+SCENE_ATTEMPTS = 8
+"""Redraws of a scene without a visible target before ``generate_scene`` gives up."""
+MIN_COMPLETION_POINTS = 8
+"""Fewest observed target points a ``completion`` mismatch completes from; below it the task uses ``deform``."""
 
 
 @dataclass
@@ -95,9 +105,9 @@ class TaskGenConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.depth_noise, dict):
-            self.depth_noise = _dc_from_dict(DepthNoise, self.depth_noise, "depth_noise")
+            self.depth_noise = _nested(DepthNoise, self.depth_noise, "depth_noise")
         if isinstance(self.initializer_config, dict):
-            self.initializer_config = InitializerConfig.from_dict(self.initializer_config)
+            self.initializer_config = _nested(InitializerConfig, self.initializer_config, "initializer_config")
         for k in ("families", "objects_per_scene", "mismatches", "mismatch_level"):
             setattr(self, k, tuple(getattr(self, k)))
         if self.object_names is not None:
@@ -133,8 +143,8 @@ class TaskGenConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TaskGenConfig":
-        from gizmo_gym.config import ConfigError, from_dict
-
+        """Build a config from a mapping (``gizmo_gym.config.from_dict``: unknown keys and mistyped values raise
+        ``TaskError`` naming the field)."""
         try:
             return from_dict(cls, d)
         except ConfigError as e:
@@ -142,9 +152,7 @@ class TaskGenConfig:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "TaskGenConfig":
-        """Load a config (``gizmo_gym.config``: unknown keys and mistyped values raise ``TaskError``)."""
-        from gizmo_gym.config import ConfigError, load_config
-
+        """Load a YAML config (``gizmo_gym.config.load_config``: the ``TaskError`` names the file and the field)."""
         try:
             return load_config(path, cls)
         except ConfigError as e:
@@ -167,15 +175,12 @@ class TaskGenConfig:
 _PER_TASK_FIELDS = ("initializer", "initializer_config", "mismatches", "mismatch_level", "scene_cache_size", "object_samples")
 
 
-def _dc_from_dict(cls, d: dict, what: str):
-    names = {f.name for f in fields(cls)}
-    unknown = set(d) - names
-    if unknown:
-        raise TaskError(f"{what}: unknown keys {sorted(unknown)}")
+def _nested(cls, data: dict, field_name: str):
+    """A nested config given as a mapping to the constructor (the YAML loader builds these itself)."""
     try:
-        return cls(**d)
-    except TypeError as e:
-        raise TaskError(f"{what}: {e}") from None
+        return from_dict(cls, data, prefix=f"{field_name}.")
+    except ConfigError as e:
+        raise TaskError(f"config: {e}") from None
 
 
 #: A small, fast pool for the env's embedded default (well-known shapes, 6-30 cm).
@@ -201,73 +206,74 @@ def default_config() -> TaskGenConfig:
 
 
 @dataclass
-class _Scene:
+class Scene:
+    """One generated scene, shared by ``targets_per_scene`` tasks (its arrays are read-only).
+
+    Attributes:
+        index, attempt: the scene index and the redraw that produced it.
+        layout: the ``SceneLayout``.
+        K, poses, rgbs, depths, ids, visible, points, colors: the simulated capture
+            (``simulate.SimulatedCapture``: noisy depth, raw instance ids, per-frame object pixel counts, fused cloud).
+        targets: object indices with a frame of at least ``min_visible_px`` pixels, most visible first.
+    """
+
     index: int
     layout: SceneLayout
     K: np.ndarray
     poses: list[np.ndarray]
     rgbs: list[np.ndarray]
-    depths: list[np.ndarray]  # noisy
+    depths: list[np.ndarray]
     ids: list[np.ndarray]
     points: np.ndarray
     colors: np.ndarray
-    visible: np.ndarray  # (frames, objects) visible pixel counts
-    targets: list[int]  # object indices, most visible first
+    visible: np.ndarray
+    targets: list[int]
     attempt: int
 
 
-_CACHE: "OrderedDict[tuple, _Scene]" = OrderedDict()
+_CACHE: "OrderedDict[tuple, Scene]" = OrderedDict()
 
 
-def generate_scene(config: TaskGenConfig, scene_index: int) -> _Scene:
-    """Build (or fetch from the per-process cache) scene ``scene_index`` of ``config``."""
+def generate_scene(config: TaskGenConfig, scene_index: int) -> Scene:
+    """Build (or fetch from the per-process cache) scene ``scene_index`` of ``config``.
+
+    A scene where no object reaches ``min_visible_px`` in some frame is redrawn (attempt ``a`` draws from
+    ``default_rng([base_seed, scene_index, a, SCENE_STREAM])``), at most ``SCENE_ATTEMPTS`` times.
+    """
     key = (config.scene_fingerprint(), scene_index)
     if key in _CACHE:
         _CACHE.move_to_end(key)
         return _CACHE[key]
     scene = None
-    for attempt in range(8):  # a scene where no object is visible enough is redrawn, deterministically
+    for attempt in range(SCENE_ATTEMPTS):
         scene = _build_scene(config, scene_index, attempt)
         if scene.targets:
             break
     if not scene.targets:
-        raise TaskError(f"scene: no visible target after 8 attempts for scene {scene_index}; lower min_visible_px")
+        raise TaskError(f"scene: no visible target after {SCENE_ATTEMPTS} attempts for scene {scene_index}; lower min_visible_px")
     _CACHE[key] = scene
     while len(_CACHE) > max(config.scene_cache_size, 1):
         _CACHE.popitem(last=False)
     return scene
 
 
-def _build_scene(config: TaskGenConfig, scene_index: int, attempt: int) -> _Scene:
-    from gizmo_gym.render import Camera, MeshInstance, render_rgbd
-
-    rng = np.random.default_rng([config.base_seed, scene_index, attempt, 1])
+def _build_scene(config: TaskGenConfig, scene_index: int, attempt: int) -> Scene:
+    rng = np.random.default_rng([config.base_seed, scene_index, attempt, SCENE_STREAM])
     family = config.families[scene_index % len(config.families)]
     pool = list(config.object_names) if config.object_names else list(default_object_pool())
     n_obj = int(rng.integers(config.objects_per_scene[0], config.objects_per_scene[1] + 1))
     layout = build_layout(family, rng, pool, n_obj, dup_prob=config.near_duplicate_prob)
-    meshes = [MeshInstance(o.world_vertices(), o.canonical.faces, o.colors) for o in layout.objects]
-    meshes += [MeshInstance(m.vertices, m.faces, c) for m, c in layout.static]
     K = intrinsics(config.width, config.height, config.hfov_deg)
     poses = orbit_trajectory(layout.focus, layout.radius, layout.elevation_deg, config.num_frames, rng, arc_deg=layout.arc_deg)
-    rgbs, depths, idss = [], [], []
-    n = len(layout.objects)
-    visible = np.zeros((len(poses), n), dtype=np.int64)
-    for f, c2w in enumerate(poses):
-        cam = Camera(K, c2w, config.width, config.height, near=0.05, far=20.0)
-        rgb, depth, ids = render_rgbd(meshes, cam, light_dir=layout.light_dir, ambient=layout.ambient)
-        noisy = apply_depth_noise(depth, K, rng, config.depth_noise)
-        rgbs.append(rgb)
-        depths.append(noisy)
-        idss.append(ids)
-        visible[f] = np.bincount(ids[ids >= 0].ravel(), minlength=len(meshes))[:n]
-    pts, cols = fuse_frames(depths, rgbs, [K] * len(poses), poses, voxel_m=config.voxel_m, max_points=config.max_points, rng=rng)
-    good = visible >= config.min_visible_px
-    score = np.where(good, visible, 0).sum(0)
+    sim = simulate_capture(layout, K, poses, config.width, config.height, rng, depth_noise=config.depth_noise,
+                           voxel_m=config.voxel_m, max_points=config.max_points)
+    good = sim.visible >= config.min_visible_px
+    score = np.where(good, sim.visible, 0).sum(0)
     targets = [int(i) for i in np.argsort(-score, kind="stable") if score[i] > 0]
-    for a in (*rgbs, *depths, *idss, pts, cols):  # shared by every task of the scene: never mutate
+    for a in (*sim.rgbs, *sim.depths, *sim.ids, sim.points, sim.colors):  # shared by every task of the scene: never mutate
         a.setflags(write=False)
-    return _Scene(scene_index, layout, K, poses, rgbs, depths, idss, pts, cols, visible, targets, attempt)
+    return Scene(scene_index, layout, K, sim.poses, sim.rgbs, sim.depths, sim.ids, sim.points, sim.colors, sim.visible,
+                 targets, attempt)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -278,7 +284,7 @@ def _build_scene(config: TaskGenConfig, scene_index: int, attempt: int) -> _Scen
 
 
 
-def _referring_text(scene: _Scene, obj_idx: int, frame: int) -> str:
+def _referring_text(scene: Scene, obj_idx: int, frame: int) -> str:
     objs = scene.layout.objects
     o = objs[obj_idx]
     name = ycb_display_name(o.name)
@@ -310,7 +316,7 @@ def generate_task(config: TaskGenConfig, seed: int) -> Task:
         raise TaskError(f"seed: expected a non-negative integer, got {seed!r}")
     seed = int(seed)
     scene = generate_scene(config, seed // config.targets_per_scene)
-    rng = np.random.default_rng([config.base_seed, seed, 2])
+    rng = np.random.default_rng([config.base_seed, seed, TASK_STREAM])
     obj_idx = scene.targets[(seed % config.targets_per_scene) % len(scene.targets)]
     obj = scene.layout.objects[obj_idx]
 
@@ -326,7 +332,7 @@ def generate_task(config: TaskGenConfig, seed: int) -> Task:
     observed = backproject(frames[0].depth, frames[0].K, frames[0].cam_to_world, frames[0].mask)[0]
     kind = config.mismatches[int(rng.integers(len(config.mismatches)))]
     level = float(rng.uniform(*config.mismatch_level))
-    if kind == "completion" and len(observed) < 8:
+    if kind == "completion" and len(observed) < MIN_COMPLETION_POINTS:
         kind = "deform"  # too little seen to complete from; recorded in provenance
     observed_local = ((observed - target.center) @ target.rotation) / target.size
     cam_pos = frames[0].cam_to_world[:3, 3]
@@ -385,7 +391,7 @@ def generate_task(config: TaskGenConfig, seed: int) -> Task:
     )
 
 
-def _worker_init() -> None:
+def worker_init() -> None:
     """Worker setup of the CLI's process pool (importable, so that ``spawn`` can pickle it)."""
     import os
 

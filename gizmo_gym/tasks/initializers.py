@@ -21,11 +21,12 @@ Every result is clipped into the pose bounds of ``gizmo_gym.pose`` (sizes in ``[
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
-from gizmo_gym.errors import TaskError
+from gizmo_gym.config import from_dict
+from gizmo_gym.errors import ConfigError, TaskError
 from gizmo_gym.pose import AXIS_PERMUTATIONS, SIZE_MAX_M, SIZE_MIN_M, PoseState, axis_angle_matrix, orthonormalize, permutation_matrix  # noqa: F401 (re-exported)
 
 __all__ = ["INITIALIZERS", "InitializerConfig", "make_initial_pose", "random_rotation", "axis_angle_matrix"]
@@ -66,12 +67,12 @@ class InitializerConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "InitializerConfig":
-        d = dict(d or {})
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise TaskError(f"initializer_config: unknown keys {sorted(unknown)}")
-        return cls(**d)
+        """Build from a mapping (``None``: the defaults); an unknown key or a mistyped value raises ``TaskError``
+        naming ``initializer_config.<key>`` (``gizmo_gym.config.from_dict``)."""
+        try:
+            return from_dict(cls, dict(d or {}), prefix="initializer_config.")
+        except ConfigError as e:
+            raise TaskError(f"config: {e}") from None
 
 
 def _random_axis(rng: np.random.Generator) -> np.ndarray:

@@ -12,7 +12,6 @@ YCB meshes: 78 objects of the YCB object set (Calli et al., 2015), as shipped by
 from __future__ import annotations
 
 import functools
-import hashlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -270,10 +269,6 @@ def detect_symmetry(vertices: np.ndarray, faces: np.ndarray, *, tol: float = 0.0
 def ycb_symmetry(name: str, tol: float = 0.004) -> dict | None:
     """Cached ``detect_symmetry`` of a YCB object."""
     return _ycb_symmetry(name, tol)
-
-
-def _hash_seed(*parts) -> int:
-    return int.from_bytes(hashlib.sha256("|".join(map(str, parts)).encode()).digest()[:8], "little")
 
 
 _PALETTE = np.array(

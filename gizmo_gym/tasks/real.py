@@ -20,14 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from gizmo_gym.errors import GizmoError, TaskError
+from gizmo_gym.errors import TaskError
 from gizmo_gym.pose import PoseState, orthonormalize
-from gizmo_gym.tasks.capture import backproject, box_of_mask, fuse_frames, project_points
+from gizmo_gym.tasks.capture import backproject, box_of_mask, dilate_mask, fuse_frames, project_points
 from gizmo_gym.tasks.format import Frame, Task
 from gizmo_gym.tasks.initializers import InitializerConfig, initial_pose_for_task, make_initial_pose  # noqa: F401 (re-exported)
-from gizmo_gym.tasks.meshes import aligned_frame, canonicalize, detect_symmetry, load_ycb, procedural_colors, sample_surface, ycb_display_name, ycb_frame, ycb_symmetry
+from gizmo_gym.tasks.meshes import MeshData, aligned_frame, canonicalize, detect_symmetry, load_ycb, procedural_colors, sample_surface, ycb_display_name, ycb_frame, ycb_symmetry
 from gizmo_gym.tasks.mismatch import make_asset
-from gizmo_gym.tasks.meshes import MeshData
 
 __all__ = ["YCBV_CLASSES", "default_ycbv_root", "load_ycbv_tasks", "load_bop_scene", "initial_pose_for_task"]
 
@@ -354,6 +353,4 @@ def _mask_from_depth(surface_world: np.ndarray, depth: np.ndarray, K: np.ndarray
     hit = (d > 0) & (np.abs(d - z) < tol_m)
     mask = np.zeros((h, w), dtype=bool)
     mask[px[hit, 1], px[hit, 0]] = True
-    from gizmo_gym.tasks.capture import _dilate
-
-    return _dilate(mask, 1) & (depth > 0)
+    return dilate_mask(mask, 1) & (depth > 0)

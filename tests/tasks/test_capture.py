@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from gizmo_gym.tasks.capture import DepthNoise, apply_depth_noise, backproject, fuse_frames, intrinsics, look_at, project_points
+from gizmo_gym.tasks.capture import (DepthNoise, apply_depth_noise, backproject, dilate_mask, fuse_frames, intrinsics, look_at,
+                                    project_points)
 
 
 def _plane_depth(w=160, h=120, z=1.0, tilt_deg=0.0):
@@ -91,3 +92,15 @@ def test_backproject_inverts_projection_and_fusion_merges_views():
     p2, _ = fuse_frames([depth, depth], [rgb, rgb], [K, K], [c2w, c2w], voxel_m=0.01, max_points=1000)
     assert len(p2) == 1000 and p2.dtype == np.float32 and len(full) > 1000
     assert len(np.unique(p2, axis=0)) == 1000 and set(map(tuple, p2)) <= set(map(tuple, full))
+
+
+def test_dilate_mask_grows_by_4_neighbour_steps():
+    m = np.zeros((9, 9), dtype=bool)
+    m[4, 4] = True
+    m[0, 8] = True  # at the border: grows inside the image only
+    one, two = dilate_mask(m, 1), dilate_mask(m, 2)
+    assert one.sum() == 5 + 3 and two.sum() == 13 + 6  # a plus, then a diamond (|dy| + |dx| <= r)
+    yy, xx = np.mgrid[:9, :9]
+    assert (two == ((np.abs(yy - 4) + np.abs(xx - 4) <= 2) | (yy + np.abs(xx - 8) <= 2))).all()
+    same = dilate_mask(m, 0)
+    assert (same == m).all() and same is not m and m.sum() == 2  # a copy; the input is untouched

@@ -18,9 +18,11 @@ def test_generate_resume_shard_and_stats(tmp_path, capsys):
     assert main(["generate", "--config", TINY, "--num", "4", "--out", str(a), "--workers", "1", "--no-progress"]) == 0
     files = sorted(p.name for p in a.glob("*.task.npz"))
     assert files == [f"tiny-{i:07d}.task.npz" for i in range(4)]
-    # shards 0/2 and 1/2 together give the same files (blocks of targets_per_scene = 2 seeds)
-    for shard in ("0/2", "1/2"):
+    # shards 0/2 and 1/2 together give the same files (blocks of targets_per_scene = 2 seeds: shard I owns block b
+    # when b % 2 == I)
+    for shard, owned in (("0/2", [0, 1]), ("1/2", [0, 1, 2, 3])):
         assert main(["generate", "--config", TINY, "--num", "4", "--out", str(b), "--workers", "1", "--shard", shard, "--no-progress"]) == 0
+        assert sorted(p.name for p in b.glob("*.task.npz")) == [f"tiny-{i:07d}.task.npz" for i in owned]
     for name in files:
         assert (a / name).read_bytes() == (b / name).read_bytes()
     # resume: nothing left to do
@@ -41,7 +43,13 @@ def test_other_config_in_the_same_dir_is_refused(tmp_path, capsys):
     other.write_text(Path(TINY).read_text().replace("num_frames: 10", "num_frames: 11"))
     assert main(["generate", "--config", str(other), "--num", "1", "--out", str(a), "--workers", "1", "--no-progress"]) == 2
     assert "another config" in capsys.readouterr().err
-    assert main(["generate", "--config", TINY, "--num", "1", "--out", str(a), "--shard", "3/2"]) == 2
+    capsys.readouterr()
+    for bad in ("3/2", "x/2"):  # one line naming the flag, nothing generated
+        fresh = tmp_path / f"shard{bad[0]}"
+        assert main(["generate", "--config", TINY, "--num", "1", "--out", str(fresh), "--shard", bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: --shard: expected I/N") and err.count("\n") == 1 and repr(bad) in err
+        assert not fresh.exists()
 
 
 @pytest.mark.slow

@@ -5,7 +5,9 @@ import pytest
 
 from gizmo_gym.errors import TaskError
 from gizmo_gym.tasks.capture import backproject, project_points
+from gizmo_gym.tasks.capture import DepthNoise
 from gizmo_gym.tasks.format import load_task, save_task
+from gizmo_gym.tasks.initializers import InitializerConfig
 from gizmo_gym.tasks.generate import TaskGenConfig, default_config, generate_scene, generate_task
 from gizmo_gym.tasks import generate as gen_mod
 
@@ -127,9 +129,22 @@ def test_config_validation_and_yaml(tmp_path):
         TaskGenConfig.from_dict({"num_frame": 3})
     with pytest.raises(TaskError, match="num_frames: expected int"):
         TaskGenConfig.from_dict({"num_frames": "many"})
+    # nested configs given as mappings, to the constructor or through the loader, name the nested field
+    direct = TaskGenConfig(depth_noise={"sigma0_m": 0.002}, initializer_config={"boxer_rot_deg": 9.0})
+    assert direct.depth_noise == DepthNoise(sigma0_m=0.002) and direct.initializer_config.boxer_rot_deg == 9.0
+    with pytest.raises(TaskError, match=r"unknown config key\(s\) depth_noise.sigma\b"):
+        TaskGenConfig(depth_noise={"sigma": 0.002})
+    with pytest.raises(TaskError, match=r"initializer_config.boxer_rot_deg: expected float"):
+        TaskGenConfig.from_dict({"initializer_config": {"boxer_rot_deg": "big"}})
+    with pytest.raises(TaskError, match=r"unknown config key\(s\) initializer_config.boxer_rot"):
+        InitializerConfig.from_dict({"boxer_rot": 1.0})
     p = tmp_path / "c.yaml"
     p.write_text("name: t\nnum_frames: 12\ndepth_noise: {sigma0_m: 0.002}\ninitializer_config: {random_rot_deg: 90}\n")
     c = TaskGenConfig.from_yaml(p)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("depth_noise: {dropout: lots}\n")
+    with pytest.raises(TaskError, match=r"bad.yaml: depth_noise.dropout: expected float"):
+        TaskGenConfig.from_yaml(bad)
     assert c.num_frames == 12 and c.depth_noise.sigma0_m == 0.002 and c.initializer_config.random_rot_deg == 90
     assert c.fingerprint() != TaskGenConfig().fingerprint()
     with pytest.raises(TaskError, match="seed"):

@@ -10,7 +10,10 @@ import pytest
 
 from gizmo_gym.metrics import box_iou_3d, rotation_error_deg
 from gizmo_gym.pose import AXIS_PERMUTATIONS, PoseState, box_corners, euler_zxy_matrix, permutation_matrix
+from gizmo_gym.tasks.capture import intrinsics, orbit_trajectory
 from gizmo_gym.tasks.format import validate_task
+from gizmo_gym.tasks.scenes import build_layout
+from gizmo_gym.tasks.simulate import simulate_capture
 from upstream.bridge import BRIDGE_INITIALIZER, bundle_to_task, capture_rgb, equivalent_box_nearest
 from upstream.compose import read_gltf_graph
 from upstream.config import RunConfig, config_from_dict, load_run_config
@@ -19,7 +22,7 @@ from upstream.generate import PointCompletionGenerator
 from upstream.parse import GroundTruthObject, OracleDetector, ParseConfig, parse_capture
 from upstream.run import (NOOP_ACTION, SceneInput, build_tasks, load_scenes, main, make_detector, real_up, run_episode,
                           run_scene)
-from upstream.synthetic import speed_profile_times
+from upstream.synthetic import speed_profile_poses, speed_profile_times, synthetic_capture
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = sorted((ROOT / "configs" / "upstream").glob("*.yaml"))
@@ -140,6 +143,44 @@ def test_speed_profile_is_monotone_with_varying_speed():
     steps = np.diff(t)
     assert steps.max() / steps.min() > 5  # lingering and sweeping phases
     assert np.allclose(speed_profile_times(5, 0.0, 3), np.linspace(0, 1, 5))
+
+
+def test_synthetic_capture_is_the_shared_simulator_along_the_speed_profile():
+    """Scene 0 of the tiny config: attempts 0 and 1 have a frame without objects, attempt 2 is the capture, made by
+    ``gizmo_gym.tasks.simulate`` along the dense orbit picked at the speed profile's times."""
+    cfg = load_run_config(TINY).synthetic
+    t = synthetic_capture(cfg, 0)
+    k = intrinsics(cfg.width, cfg.height, cfg.hfov_deg)
+    sims = []
+    for attempt in range(3):
+        rng = np.random.default_rng([cfg.base_seed, 0, attempt])
+        n_obj = int(rng.integers(cfg.objects_per_scene[0], cfg.objects_per_scene[1] + 1))
+        layout = build_layout("room", rng, list(cfg.object_names), n_obj, dup_prob=cfg.near_duplicate_prob)
+        poses = speed_profile_poses(layout, cfg, rng)
+        sims.append(simulate_capture(layout, k, poses, cfg.width, cfg.height, rng, depth_noise=cfg.depth_noise,
+                                     voxel_m=cfg.voxel_m, max_points=cfg.max_points, min_object_px=cfg.min_visible_px))
+    assert sims[0] is None and sims[1] is None and sims[2] is not None
+    sim = sims[2]
+    assert t.capture.depths.tobytes() == np.stack(sim.depths).tobytes()
+    assert t.capture.poses.tobytes() == np.stack(poses).tobytes() and t.capture.colors.tobytes() == np.stack(sim.rgbs).tobytes()
+    assert t.scene_points.tobytes() == sim.points.tobytes() and t.scene_colors.tobytes() == sim.colors.tobytes()
+    n = len(layout.objects)
+    assert t.names == [o.name for o in layout.objects] and len(t.objects) == n
+    np.testing.assert_array_equal(t.instance_ids, np.where(np.stack(sim.ids) < n, np.stack(sim.ids), -1))
+    assert (np.stack(sim.ids) >= n).any() and (t.instance_ids < n).all()  # furniture ids become -1
+
+
+def test_speed_profile_poses_pick_the_dense_orbit_at_the_profile_times():
+    cfg = load_run_config(TINY).synthetic
+    layout = build_layout("room", np.random.default_rng(3), list(cfg.object_names), 2, dup_prob=0.0)
+    n_dense = cfg.num_frames * cfg.dense_factor
+    dense = orbit_trajectory(layout.focus, layout.radius, layout.elevation_deg, n_dense, np.random.default_rng(4),
+                             arc_deg=layout.arc_deg)
+    poses = speed_profile_poses(layout, cfg, np.random.default_rng(4))
+    times = speed_profile_times(cfg.num_frames, cfg.speed_variation, cfg.speed_cycles)
+    picked = [int(np.argmin([np.abs(p - d).max() for d in dense])) for p in poses]
+    assert picked == np.floor(times * (n_dense - 1) + 0.5).astype(int).tolist()
+    assert picked[0] == 0 and picked[-1] == n_dense - 1 and len(set(np.diff(picked).tolist())) > 2  # uneven steps
 
 
 def test_real_up_reads_gravity(tmp_path):
