@@ -14,6 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from trainers.episodes import TaskSource, run_episode
+from trainers.tables import COLUMNS, HARD_COLUMNS, format_html
+
 __all__ = ["write_report", "svg_cdf", "svg_lines", "sample_episodes"]
 
 _COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf")
@@ -94,22 +97,6 @@ def sample_episodes(episodes: list[dict], n: int) -> list[int]:
     return picked[:n]
 
 
-def _table_html(rows: dict, policy: str, columns) -> str:
-    from trainers.evaluate import _cell
-
-    head = "".join(f"<th>{html.escape(h)}</th>" for _, h in columns)
-    out = [f"<table><tr><th>initializer</th><th>dataset</th><th>row</th>{head}</tr>"]
-    for init, entry in rows.items():
-        groups = [("all", entry)] + (list(entry["datasets"].items()) if len(entry["datasets"]) > 1 else [])
-        for ds, g in groups:
-            for which, label in (("before", "before refinement"), ("after", policy)):
-                cells = "".join(f"<td>{html.escape(_cell(k, g[which].get(k)))}</td>" for k, _ in columns)
-                cls = ' class="after"' if which == "after" else ""
-                out.append(f"<tr{cls}><td>{html.escape(init)}</td><td>{html.escape(ds)}</td><td>{html.escape(label)}</td>{cells}</tr>")
-    out.append("</table>")
-    return "\n".join(out)
-
-
 def _composite(obs: dict) -> np.ndarray:
     from gizmo_gym.conversation import observation_images
     from gizmo_gym.render.tiling import tile_images
@@ -125,13 +112,13 @@ def _fmt_metrics(m: dict) -> str:
 def _render_samples(out: Path, meta: dict, episodes: list[dict], picks: list[int]) -> list[str]:
     from PIL import Image
 
-    from trainers.evaluate import EvalConfig, TaskSource, _make_env, run_episode
+    from gizmo_gym.env_config import EnvConfig, make_env
     from gizmo_gym.pose import PoseState
     from trainers.policies import ScriptedPolicy
 
-    cfg = EvalConfig(**meta["config"])
-    source = TaskSource(cfg.tasks, cfg.real, cfg.num, cfg.seed)
-    env = _make_env(cfg, image_size=cfg.report_image_size)
+    cfg = meta["config"]
+    source = TaskSource(cfg["tasks"], cfg["real"], cfg["num"], cfg["seed"])
+    env = make_env(EnvConfig(**cfg["env"]), image_size=cfg["report_image_size"])
     files = out / "report_files"
     files.mkdir(exist_ok=True)
     sections = []
@@ -164,11 +151,12 @@ def _render_samples(out: Path, meta: dict, episodes: list[dict], picks: list[int
 
 
 def write_report(out: str | Path, meta: dict, rows: dict, episodes: list[dict]) -> Path:
-    """Write ``out/report.html`` (and the sample episodes' images under ``out/report_files/``)."""
-    from trainers.evaluate import COLUMNS, HARD_COLUMNS
+    """Write ``out/report.html`` (and the sample episodes' images under ``out/report_files/``).
 
+    ``meta`` is the run's (``results.json``): ``meta["config"]`` is ``asdict`` of its ``EvalConfig``.
+    """
     out = Path(out)
-    cfg = meta["config"]
+    cfg, env = meta["config"], meta["config"]["env"]
     columns = HARD_COLUMNS if meta.get("hard") else COLUMNS
     inits = list(rows)
     plots = []
@@ -181,7 +169,7 @@ def write_report(out: str | Path, meta: dict, rows: dict, episodes: list[dict]) 
             series[f"{name} after"] = np.array([e["final_metrics"][key] for e in eps])
         plots.append(svg_cdf(series, label, x_max=x_max))
     for key, label in (("add_sb_rel", "median ADD-SB / diameter"), ("rotation_error_deg", "median rotation error (°)")):
-        series = {name: _per_turn([e for e in episodes if e["initializer"] == name], key, cfg["max_turns"]) for name in inits}
+        series = {name: _per_turn([e for e in episodes if e["initializer"] == name], key, env["max_turns"]) for name in inits}
         plots.append(svg_lines(series, "turn", label))
     picks = sample_episodes(episodes, cfg.get("report_samples", 6))
     samples = _render_samples(out, meta, episodes, picks) if picks else []
@@ -191,12 +179,12 @@ td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}} tr.after{{backgr
 .turn{{border-top:1px solid #ddd;margin:6px 0}} .turn img{{max-width:100%}} pre{{background:#f6f6f6;padding:4px;white-space:pre-wrap}}
 .m{{color:#333;font-size:13px}}</style></head><body>
 <h1>Policy <code>{html.escape(meta['policy'])}</code> on {html.escape(meta['tasks'])}</h1>
-<p>{meta['num_tasks']} tasks, {meta['num_episodes']} episodes{', hard subset' if meta.get('hard') else ''}; max {cfg['max_turns']} turns,
-{cfg['num_views']} view(s), invalid actions: {html.escape(cfg['invalid_action'])}; {meta['wall_s']:.1f} s with {meta['workers']} worker(s).
+<p>{meta['num_tasks']} tasks, {meta['num_episodes']} episodes{', hard subset' if meta.get('hard') else ''}; max {env['max_turns']} turns,
+{env['num_views']} view(s), invalid actions: {html.escape(env['invalid_action'])}; {meta['wall_s']:.1f} s with {meta['workers']} worker(s).
 ADD-SB compares the asset at the final pose with the same asset at the target (m); @k = ADD-SB below k × diameter;
 rotation error and Rot@5° on asymmetric objects; invalid = invalid actions / actions.</p>
 <h2>Results</h2>
-{_table_html(rows, meta['policy'], columns)}
+{format_html(rows, meta['policy'], columns)}
 <h2>Error distributions (before / after refinement) and error vs turn</h2>
 <div class="plots">{''.join(plots)}</div>
 <h2>Sample episodes ({len(samples)})</h2>

@@ -7,9 +7,10 @@ hard_rot_deg: 30.0
 hard_add_rel: 0.1
 initializers: [any6d]
 seed: 0
-max_turns: 12
-num_views: 1
-image_size: 64
+env:                  # the env's options (gizmo_gym.env_config.EnvConfig)
+  max_turns: 12
+  num_views: 1
+  image_size: 64
 report_image_size: 448
 report_samples: 4
 workers: 2

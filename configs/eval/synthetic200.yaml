@@ -5,9 +5,10 @@ tasks: out/tasks/default200
 num: 200
 initializers: [random, boxer, any6d, sam3d]
 seed: 0
-max_turns: 12
-num_views: 1
-image_size: 64        # noop / random / expert / icp do not look at the images; the report re-renders at 448
+env:                  # the env's options (gizmo_gym.env_config.EnvConfig)
+  max_turns: 12
+  num_views: 1
+  image_size: 64      # noop / random / expert / icp do not look at the images; the report re-renders at 448
 report_image_size: 448
 report_samples: 6
 workers: 2

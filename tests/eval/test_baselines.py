@@ -131,13 +131,13 @@ def test_make_policy_names_and_privileged_inputs():
 
 @pytest.mark.slow
 def test_hf_policy_from_a_tiny_checkpoint_runs_an_episode(tasks, tmp_path):
-    from gizmo_gym.env import GizmoPlacementEnv
-    from trainers.evaluate import run_episode
+    from gizmo_gym.env_config import EnvConfig, make_env
+    from trainers.episodes import run_episode
     from trainers.tiny import build_tiny_vlm
 
     path = build_tiny_vlm(tmp_path / "tiny")
     pol = make_policy(f"hf:{path}")
-    env = GizmoPlacementEnv(max_turns=2, image_size=64, invalid_action="reject")
+    env = make_env(EnvConfig(max_turns=2, image_size=64, invalid_action="reject"))
     try:
         rec = run_episode(env, pol, tasks[0], tasks[0].initial, tasks[0].initializer, seed=0)
     finally:
@@ -157,3 +157,13 @@ def test_hf_policy_from_a_tiny_checkpoint_runs_an_episode(tasks, tmp_path):
     if not any(valid):
         assert PoseState.from_dict(rec["final_pose"]).allclose(tasks[0].initial, atol=1e-12)
         assert rec["stopped"] is False and rec["truncated"] is True
+
+
+def test_the_icp_baseline_lives_in_trainers_icp_and_baselines_re_exports_it():
+    import trainers.baselines as baselines
+    import trainers.icp as icp
+
+    assert all(getattr(baselines, name) is getattr(icp, name) for name in icp.__all__)
+    pol = make_policy("icp-single", seed=3)
+    assert type(pol) is icp.ICPPolicy and (pol.config.hypotheses, pol.config.seed) == ("single", 3)
+    assert make_policy("icp").config.hypotheses == "relabel"

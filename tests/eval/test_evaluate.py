@@ -4,11 +4,13 @@ success, hard subset, shards, worker-count determinism, CLI, real YCB-Video fram
 import json
 import subprocess
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from gizmo_gym.env_config import EnvConfig
 from gizmo_gym.errors import GizmoError
 from gizmo_gym.metrics import add_sb, box_giou_3d, box_iou_3d, diameter, rotation_error_deg
 from gizmo_gym.pose import PoseState, transform_points
@@ -19,7 +21,7 @@ YCBV = REPO / ".." / "shared" / "realdata" / "ycbv"
 
 
 def run_eval(task_dir, policy, out=None, **kw):
-    cfg = EvalConfig(policy=policy, tasks=str(task_dir), image_size=32, report_samples=0, **kw)
+    cfg = EvalConfig(policy=policy, tasks=str(task_dir), env=EnvConfig(image_size=32), report_samples=0, **kw)
     result = evaluate(cfg, progress=False)
     if out is not None:
         write_outputs(result, out, report=False)
@@ -170,6 +172,10 @@ def test_cli_writes_every_output_and_a_report(task_dir, tmp_path):
         assert (out / f).is_file(), f
     page = (out / "report.html").read_text()
     assert "<table>" in page and "<svg" in page and "report_files/" in page and "<pre>" in page
+    from trainers.tables import COLUMNS, format_html
+
+    rows = json.loads((out / "results.json").read_text())["initializers"]
+    assert format_html(rows, "expert", COLUMNS) in page  # the report's table is the tables module's
     from PIL import Image
 
     first = sorted((out / "report_files").iterdir())[0]
@@ -180,7 +186,86 @@ def test_cli_writes_every_output_and_a_report(task_dir, tmp_path):
 @pytest.mark.skipif(not (YCBV / "data").is_dir(), reason="../shared/realdata/ycbv is absent")
 @pytest.mark.slow
 def test_real_ycbv_frames_evaluate_with_the_expert():
-    result = evaluate(EvalConfig(policy="expert", real="ycbv", num=2, initializers=["boxer"], image_size=32, report_samples=0), progress=False)
+    result = evaluate(EvalConfig(policy="expert", real="ycbv", num=2, initializers=["boxer"], env=EnvConfig(image_size=32),
+                                 report_samples=0), progress=False)
     assert {e["dataset"] for e in result["episodes"]} == {"ycbv"}
     rows = table_rows(result["episodes"])
     assert rows["boxer"]["after"]["add_sb_at_0.05"] == 1.0
+
+
+def test_the_old_import_paths_name_the_moved_objects():
+    import trainers.episodes as episodes
+    import trainers.evaluate as ev
+    import trainers.tables as tables
+
+    assert ev.TaskSource is episodes.TaskSource and ev.run_episode is episodes.run_episode
+    assert all(getattr(ev, n) is getattr(tables, n) for n in ("summarize", "table_rows", "format_markdown", "COLUMNS", "HARD_COLUMNS"))
+
+
+def test_eval_configs_nest_the_env_options(tmp_path):
+    from gizmo_gym.errors import ConfigError
+
+    for name, size, views in (("synthetic200", 64, 1), ("ycbv", 64, 1), ("hard", 64, 1)):
+        cfg = EvalConfig.from_yaml(REPO / "configs" / "eval" / f"{name}.yaml").validate()
+        assert (cfg.env.image_size, cfg.env.num_views, cfg.env.max_turns) == (size, views, 12), name
+    bad = {"image_size: 64\n": "image_size", "env:\n  num_views: 5\n": "env.num_views",
+           "env:\n  initializer: boxer\n": "env.initializer", "env:\n  tasks: out/t\n": "env.tasks",
+           "report_image_size: 8\n": "report_image_size", "workers: 0\n": "workers"}
+    for text, field in bad.items():
+        path = tmp_path / "bad.yaml"
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+            EvalConfig.from_yaml(path).validate()
+
+
+def test_cli_flags_set_the_env_options_on_top_of_the_yaml(tmp_path):
+    from trainers.evaluate import _parser, config_from_args
+
+    path = tmp_path / "c.yaml"
+    path.write_text("policy: expert\nenv:\n  image_size: 64\n  invalid_action: reject\n  max_turns: 9\n")
+    a = _parser().parse_args(["--config", str(path), "--image-size", "96", "--num-views", "2", "--shard", "1/3",
+                              "--seed", "4", "--out", str(tmp_path / "o")])
+    cfg = config_from_args(a)
+    assert cfg.env == EnvConfig(image_size=96, num_views=2, max_turns=9, invalid_action="reject")
+    assert (cfg.policy, cfg.seed, cfg.shard, cfg.out) == ("expert", 4, "1/3", str(tmp_path / "o"))
+
+
+def test_a_bad_shard_flag_is_a_usage_error(capsys):
+    from trainers.evaluate import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--policy", "noop", "--shard", "2/2", "--out", "x"])
+    assert e.value.code == 2 and "--shard" in capsys.readouterr().err
+
+
+def test_the_evaluation_env_goes_through_gym_make(task_dir):
+    import gymnasium as gym
+
+    import trainers.evaluate as ev
+    from gizmo_gym.env import GizmoPlacementEnv
+
+    ev._worker_setup(EvalConfig(policy="noop", tasks=str(task_dir), env=EnvConfig(image_size=40, max_turns=3)))
+    try:
+        env = ev._WORKER["env"]
+        assert isinstance(env, gym.Wrapper) and isinstance(env.unwrapped, GizmoPlacementEnv)
+        assert (env.unwrapped.image_size, env.unwrapped.max_turns) == (40, 3)
+    finally:
+        ev._WORKER["env"].close()
+        ev._WORKER.clear()
+
+
+def test_shards_written_before_env_was_nested_still_merge(random_run, tmp_path):
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(random_run, old)
+    res = json.loads((old / "results.json").read_text())
+    cfg = res["meta"]["config"]
+    cfg.update({k: cfg["env"][k] for k in ("max_turns", "num_views", "image_size", "invalid_action")})
+    del cfg["env"]
+    (old / "results.json").write_text(json.dumps(res))
+    merged = merge_results([old])
+    assert merged["meta"]["config"]["env"] == asdict(EnvConfig(image_size=32))
+    assert EvalConfig.from_dict(merged["meta"]["config"]).env.image_size == 32
+    write_outputs(merged, tmp_path / "m", report=True)  # the report reads the env options from meta["config"]["env"]
+    assert "max 12 turns,\n1 view(s), invalid actions: terminate" in (tmp_path / "m" / "report.html").read_text()
