@@ -4,6 +4,7 @@ Modules: ``capture`` (posed RGB-D container, 7-Scenes loader), ``keyframes`` (Eq
 coverage), ``detectors`` / ``parse`` / ``relations`` / ``scene_graph`` (discovery, grouping, consolidation,
 relations, evidence bundles), ``generate`` (asset generators), ``bridge`` (evidence bundle -> GizmoAct task),
 ``compose`` (glTF scene with the graph), ``scene_metrics``, ``synthetic`` (captures with ground truth),
-``config`` (typed driver config), ``run`` (``python -m upstream.run``), ``bench_keyframes`` and
-``bench_synthetic`` (the results tables). ``gizmo_gym`` never imports this package.
+``config`` (typed driver config), ``run`` (``python -m upstream.run``). The results tables come from
+``benchmarks/upstream_keyframes.py`` and ``benchmarks/upstream_synthetic.py``. Built on ``gizmo_gym`` (tasks, scene
+simulator, env, config loader) and ``trainers`` (the evaluation episode loop); nothing imports this package.
 """

@@ -3,27 +3,31 @@
 ``RunConfig`` nests the settings of every stage: the synthetic capture source
 (``upstream.synthetic.SyntheticCaptureConfig``), the real-capture reader (``RealCaptureConfig``), the
 detector (``DetectorConfig``), the parse stage (``upstream.parse.ParseConfig`` with its
-``upstream.relations.RelationConfig``), the asset generator (``GeneratorConfig``), the placement episodes
-(``EnvConfig``), composition (``ComposeConfig``) and scoring (``MetricsConfig``). Every field has a
-default, so an empty YAML file is a valid config; an unknown key, a wrong type or an out-of-range value
-raises ``RunConfigError`` naming the field. Imports pyyaml and the upstream stage configs.
+``upstream.relations.RelationConfig``), the asset generator (``GeneratorConfig``), the bridge to tasks
+(``BridgeConfig``), the placement episodes (``gizmo_gym.env_config.EnvConfig``, the env's own options),
+composition (``ComposeConfig``) and scoring (``MetricsConfig``). Every field has a default, so an empty YAML
+file is a valid config. The file is read by the project's one loader (``gizmo_gym.config.load_config``): an
+unknown key, a wrong type or an out-of-range value raises ``gizmo_gym.errors.ConfigError`` (alias
+``upstream.errors.RunConfigError``) naming the file and the field.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from gizmo_gym.config import load_config
+from gizmo_gym.env_config import EnvConfig
+from gizmo_gym.errors import ConfigError
 from upstream.detectors import GeometricDetector, OracleDetector
-from upstream.errors import CaptureError, RunConfigError
 from upstream.parse import ParseConfig
-from upstream.relations import RelationConfig
 from upstream.synthetic import SyntheticCaptureConfig
 
-__all__ = ["RealCaptureConfig", "DetectorConfig", "GeneratorConfig", "EnvConfig", "ComposeConfig", "MetricsConfig",
-           "RunConfig", "load_run_config", "config_from_dict", "config_to_dict"]
+__all__ = ["RealCaptureConfig", "DetectorConfig", "GeneratorConfig", "BridgeConfig", "ComposeConfig", "MetricsConfig",
+           "RunConfig", "default_env_config", "load_run_config"]
+
+KEYFRAME_MODES = ("geometry", "uniform")
 
 
 @dataclass
@@ -65,13 +69,13 @@ class DetectorConfig:
 
     def __post_init__(self) -> None:
         if self.kind not in ("auto", "oracle", "geometric"):
-            raise RunConfigError(f"detector.kind: expected 'auto', 'oracle' or 'geometric', got {self.kind!r}")
+            raise ConfigError(f"detector.kind: expected 'auto', 'oracle' or 'geometric', got {self.kind!r}")
         for name, cls, reserved in (("oracle", OracleDetector, {"objects", "instance_ids"}),
                                     ("geometric", GeometricDetector, set())):
             allowed = {f.name for f in dataclasses.fields(cls)} - reserved
             bad = set(getattr(self, name)) - allowed
             if bad:
-                raise RunConfigError(f"detector.{name}: unknown keys {sorted(bad)} (allowed: {sorted(allowed)})")
+                raise ConfigError(f"detector.{name}: unknown keys {sorted(bad)} (allowed: {sorted(allowed)})")
 
 
 @dataclass
@@ -91,35 +95,23 @@ class GeneratorConfig:
 
     def __post_init__(self) -> None:
         if self.kind not in ("completion", "library"):
-            raise RunConfigError(f"generator.kind: expected 'completion' or 'library', got {self.kind!r}")
+            raise ConfigError(f"generator.kind: expected 'completion' or 'library', got {self.kind!r}")
 
 
 @dataclass
-class EnvConfig:
-    """The placement episode of each object (``gizmo_gym.env.GizmoPlacementEnv`` keyword arguments).
+class BridgeConfig:
+    """The task built from each object node (``upstream.bridge.bundle_to_task``).
 
     Attributes:
-        max_turns: turn budget (the paper's 12).
-        num_views: main views rendered per turn (1-4).
-        image_size: rendered image side (pixels); small keeps the CPU loop fast, the policies here
-            (expert, noop) do not look at the images.
-        ortho: also render the orthographic views.
-        invalid_action: ``"terminate"`` or ``"reject"``.
-        max_frames: views of the node kept in the task (the env shows ``num_views`` of them).
+        max_frames: views of the node kept in the task, best-seen first (the env shows ``env.num_views`` of
+            them, fewer when the node has fewer views).
     """
 
-    max_turns: int = 12
-    num_views: int = 1
-    image_size: int = 64
-    ortho: bool = False
-    invalid_action: str = "terminate"
     max_frames: int = 4
 
     def __post_init__(self) -> None:
-        if not 1 <= self.num_views <= 4 or self.max_turns < 1 or self.image_size < 32 or self.max_frames < 1:
-            raise RunConfigError("env: expected 1 <= num_views <= 4, max_turns >= 1, image_size >= 32, max_frames >= 1")
-        if self.invalid_action not in ("terminate", "reject"):
-            raise RunConfigError(f"env.invalid_action: expected 'terminate' or 'reject', got {self.invalid_action!r}")
+        if self.max_frames < 1:
+            raise ConfigError(f"bridge.max_frames: expected an integer >= 1, got {self.max_frames!r}")
 
 
 @dataclass
@@ -163,9 +155,15 @@ class MetricsConfig:
 
     def __post_init__(self) -> None:
         if self.scene_samples < 16 or self.object_samples < 16:
-            raise RunConfigError("metrics: scene_samples and object_samples must be >= 16")
+            raise ConfigError("metrics: scene_samples and object_samples must be >= 16")
         if not (self.scene_fscore_m > 0 and self.fine_fscore_m > 0 and self.object_fscore > 0):
-            raise RunConfigError("metrics: F-Score thresholds must be > 0")
+            raise ConfigError("metrics: F-Score thresholds must be > 0")
+
+
+def default_env_config() -> EnvConfig:
+    """The placement env when a config has no ``env:`` section: the env's defaults but 64-pixel images and no
+    orthographic views (the driver's policies, expert and noop, do not look at the images)."""
+    return EnvConfig(image_size=64, ortho=False)
 
 
 @dataclass
@@ -181,10 +179,15 @@ class RunConfig:
         detector: object discovery.
         parse: the parse stage (keyframes, grouping, consolidation, relations).
         generator: asset generation.
-        env: the placement episodes.
+        bridge: the task of each object node.
+        env: the placement episodes: ``gizmo_gym.env_config.EnvConfig`` (documented there). Without an
+            ``env:`` section, ``default_env_config()``; a given section starts from ``EnvConfig``'s own
+            defaults (448-pixel images, orthographic views), so the shipped configs spell out every option
+            they change. ``tasks`` and ``task_config`` must stay null (each episode's task comes from the
+            parse) and so must ``initializer`` (``x0`` is the node's representative box).
         compose: scene composition.
         metrics: scoring.
-        seed: seed of the expert policy and the env resets.
+        seed: seed of the expert policy and the env resets (object ``k`` uses ``seed + k``).
     """
 
     name: str = "upstream"
@@ -194,7 +197,8 @@ class RunConfig:
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     parse: ParseConfig = field(default_factory=ParseConfig)
     generator: GeneratorConfig = field(default_factory=GeneratorConfig)
-    env: EnvConfig = field(default_factory=EnvConfig)
+    bridge: BridgeConfig = field(default_factory=BridgeConfig)
+    env: EnvConfig = field(default_factory=default_env_config)
     compose: ComposeConfig = field(default_factory=ComposeConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     seed: int = 0
@@ -202,70 +206,21 @@ class RunConfig:
     def __post_init__(self) -> None:
         self.scenes = tuple(int(s) for s in self.scenes)
         if not self.scenes or min(self.scenes) < 0:
-            raise RunConfigError("scenes: expected a non-empty list of scene indices >= 0")
-        if self.parse.keyframes not in ("geometry", "uniform"):
-            raise RunConfigError(f"parse.keyframes: expected 'geometry' or 'uniform', got {self.parse.keyframes!r}")
+            raise ConfigError("scenes: expected a non-empty list of scene indices >= 0")
+        if self.parse.keyframes not in KEYFRAME_MODES:
+            raise ConfigError(f"parse.keyframes: expected 'geometry' or 'uniform', got {self.parse.keyframes!r}")
+        self.env.validate()
+        for name, why in (("tasks", "each episode's task comes from the parse"),
+                          ("task_config", "each episode's task comes from the parse"),
+                          ("initializer", "x0 is the node's representative box")):
+            if getattr(self.env, name) is not None:
+                raise ConfigError(f"env.{name}: must be null in an upstream config ({why}), got {getattr(self.env, name)!r}")
 
 
-_NESTED = {RunConfig, SyntheticCaptureConfig, RealCaptureConfig, DetectorConfig, ParseConfig, RelationConfig,
-           GeneratorConfig, EnvConfig, ComposeConfig, MetricsConfig}
+def load_run_config(path: str | Path | None = None) -> RunConfig:
+    """``RunConfig`` from a YAML file (``gizmo_gym.config.load_config``); ``None``: the defaults.
 
-
-def config_from_dict(cls, data, where: str = "config"):
-    """Build dataclass ``cls`` from a mapping; nested config dataclasses recurse, lists become tuples
-    where the field is a tuple. Unknown keys and bad values raise ``RunConfigError`` naming the field."""
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise RunConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise RunConfigError(f"{where}: unknown keys {unknown} (allowed: {sorted(names)})")
-    kwargs = {}
-    for key, value in data.items():
-        hint = hints[key]
-        sub = next((c for c in _NESTED if hint is c), None)
-        if sub is not None:
-            kwargs[key] = config_from_dict(sub, value, f"{where}.{key}")
-        elif isinstance(value, list) and "tuple" in str(hint).lower():
-            kwargs[key] = tuple(value)
-        else:
-            kwargs[key] = value
-    try:
-        return cls(**kwargs)
-    except RunConfigError:
-        raise
-    except (CaptureError, TypeError, ValueError) as err:
-        raise RunConfigError(f"{where}: {err}") from None
-
-
-def config_to_dict(cfg) -> dict:
-    """Plain-Python form of a config (for the results file)."""
-    out = {}
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(v):
-            out[f.name] = config_to_dict(v)
-        elif isinstance(v, tuple):
-            out[f.name] = list(v)
-        else:
-            out[f.name] = v
-    return out
-
-
-def load_run_config(path=None) -> RunConfig:
-    """``RunConfig`` from a YAML file (None: the defaults)."""
-    if path is None:
-        return RunConfig()
-    import yaml
-
-    p = Path(path)
-    if not p.is_file():
-        raise RunConfigError(f"config: no file {p}")
-    try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as err:
-        raise RunConfigError(f"config: {p} is not valid YAML ({err})") from None
-    return config_from_dict(RunConfig, data, "config")
+    Raises:
+        ConfigError: a missing file, invalid YAML, or a key or value that does not fit (file and field named).
+    """
+    return RunConfig() if path is None else load_config(path, RunConfig)

@@ -1,13 +1,14 @@
-"""Errors of the upstream adapter, all inside the project's hierarchy (``gizmo_gym.errors``).
+"""Errors of the upstream adapter, all inside the project's one error tree (``gizmo_gym.errors``).
 
 ``CaptureError`` is a ``TaskError``: a capture is the raw material of a task, so code that already
 catches ``TaskError`` keeps working. ``SceneGraphError`` covers a corrupt or inconsistent scene graph
-file. ``RunConfigError`` is a driver config (YAML) with an unknown key or a bad value. Imports only ``gizmo_gym.errors``.
+file. A driver config (YAML) with an unknown key or a bad value raises ``gizmo_gym.errors.ConfigError``;
+``RunConfigError`` is the same class under its old name. Imports only ``gizmo_gym.errors``.
 """
 
 from __future__ import annotations
 
-from gizmo_gym.errors import TaskError
+from gizmo_gym.errors import ConfigError, TaskError
 
 __all__ = ["CaptureError", "SceneGraphError", "RunConfigError"]
 
@@ -20,5 +21,5 @@ class SceneGraphError(TaskError):
     """A scene graph, evidence bundle or scene file that is missing, corrupt or inconsistent."""
 
 
-class RunConfigError(TaskError):
-    """A driver configuration (``upstream.config``) with an unknown key, a wrong type or an out-of-range value."""
+RunConfigError = ConfigError
+"""The driver config's error (``upstream.config``): ``gizmo_gym.errors.ConfigError`` under its old name."""

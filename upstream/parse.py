@@ -87,7 +87,7 @@ class ParseConfig:
     min_views: int = 2
     refit: bool = False
     refine: bool = True
-    up: Sequence[float] = (0.0, 0.0, 1.0)
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     voxel_m: float = 0.005
     relations: RelationConfig = field(default_factory=RelationConfig)
 

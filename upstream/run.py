@@ -16,10 +16,12 @@ Per scene (``run_scene``):
 2. per object node (recovered support surfaces are not objects): an asset from the configured
    ``AssetGenerator``, the node matched to a true object (Hungarian on 3D IoU, synthetic only), and a task
    from ``upstream.bridge.bundle_to_task`` (x0 = representative box, x* = the matched true box);
-3. one episode per object in ``gizmo_gym.env.GizmoPlacementEnv(tasks=task, ...)``; the policy's text goes
-   through the env's parser like any policy's; the final state is the placement;
-4. composition (``upstream.compose``; optional snapping / separation), written as ``scene.glb`` with the
-   graph, next to the scene graph files;
+3. one episode per object (``run_episode``): the env from ``gizmo_gym.env_config.make_env(config.env, tasks=task)``,
+   the evaluation episode loop ``trainers.evaluate.run_episode`` with the baseline policy of that name
+   (``trainers.baselines``); the policy's text goes through the env's parser like any policy's; the final
+   state is the placement;
+4. composition (``upstream.compose``; optional snapping / separation), written as ``scene_<policy>.glb`` with
+   the graph, next to the scene graph files;
 5. scoring with ground truth (``score_scene``): detection mAP over 3D IoU 0.05:0.05:0.50, AP@25, AP@50 of the
    object nodes' boxes; scene Chamfer (squared, both directions summed, m^2) and F-Score at 0.1 m between
    surface samples of the composed objects and of the true objects (and ``fscore_fine`` at
@@ -28,8 +30,8 @@ Per scene (``run_scene``):
    matched pairs over the true objects) and object CD / F-Score (``upstream.scene_metrics.object_metrics``)
    on the final placements. A real capture without ground truth gets the graph, the scene and counts.
 
-``--out DIR`` writes ``DIR/<capture>/{scene_graph.json,scene_graph.npz,scene.glb}`` and ``DIR/results.json``.
-Imports ``gizmo_gym`` (env, tasks, metrics), ``expert.policy`` and the upstream modules.
+``--out DIR`` writes ``DIR/<capture>/{scene_graph.json,scene_graph.npz,scene_<policy>.glb}`` and ``DIR/results.json``.
+Imports ``gizmo_gym`` (env, tasks, metrics), ``trainers`` (episode loop, baseline policies) and the upstream modules.
 """
 
 from __future__ import annotations
@@ -42,12 +44,13 @@ from pathlib import Path
 
 import numpy as np
 
+from gizmo_gym.config import to_dict
 from gizmo_gym.pose import PoseState, transform_points
 from gizmo_gym.tasks.meshes import sample_surface
 from upstream.bridge import bundle_to_task
 from upstream.capture import PosedCapture, load_7scenes
 from upstream.compose import PlacedAsset, compose_scene, separate_objects, snap_to_supporters, write_gltf
-from upstream.config import RunConfig, config_to_dict, load_run_config
+from upstream.config import RunConfig, load_run_config
 from upstream.detectors import GeometricDetector, OracleDetector
 from upstream.errors import CaptureError
 from upstream.generate import LibraryGenerator, PointCompletionGenerator, unit_box
@@ -61,7 +64,7 @@ __all__ = ["POLICIES", "NOOP_ACTION", "SceneInput", "EpisodeResult", "load_scene
            "object_nodes", "match_nodes", "real_up", "build_tasks", "run_episode", "score_scene", "run_scene", "summarize", "main"]
 
 POLICIES = ("expert", "noop")
-NOOP_ACTION = "<stop>{}</stop>"
+NOOP_ACTION = "<stop>{}</stop>"  # the noop policy's one action (trainers.baselines.NoopPolicy)
 
 
 @dataclass(eq=False)
@@ -206,47 +209,35 @@ def build_tasks(scene: SceneInput, graph: SceneGraph, config: RunConfig):
         prov = {"true_object": scene.truth.names[j]} if j is not None else {}
         task = bundle_to_task(n, scene.capture, asset, scene_points=scene.scene_points, scene_colors=scene.scene_colors,
                               task_id=f"{scene.capture.name}-node{n.node_id:03d}", target=target, object_points=pts,
-                              dataset=scene.dataset, max_frames=config.env.max_frames,
+                              dataset=scene.dataset, max_frames=config.bridge.max_frames,
                               mismatch=f"upstream-{config.generator.kind}", provenance=prov)
         out.append((n, asset, task, j))
     return out
 
 
 def run_episode(task, policy: str, config: RunConfig, seed: int = 0) -> EpisodeResult:
-    """One placement episode of ``task`` with ``policy`` (``"expert"`` or ``"noop"``) in ``GizmoPlacementEnv``."""
-    from gizmo_gym.env import GizmoPlacementEnv
+    """One placement episode of ``task`` with ``policy`` (``"expert"`` or ``"noop"``).
+
+    The env comes from ``gizmo_gym.env_config.make_env(config.env, tasks=task)`` (at most as many main views as
+    the task has frames); the episode is the evaluation loop ``trainers.evaluate.run_episode`` from the task's
+    own ``x0`` (the node's representative box), with the baseline policy of that name
+    (``trainers.baselines.make_policy``; the expert reads the hidden target, the true box).
+    """
+    from gizmo_gym.env_config import make_env
+    from trainers.baselines import make_policy
+    from trainers.evaluate import run_episode as evaluation_episode
 
     if policy not in POLICIES:
         raise CaptureError(f"--policy: expected one of {list(POLICIES)}, got {policy!r}")
-    e = config.env
-    env = GizmoPlacementEnv(tasks=task, max_turns=e.max_turns, num_views=min(e.num_views, len(task.frames)),
-                            image_size=e.image_size, ortho=e.ortho, invalid_action=e.invalid_action)
+    env = make_env(config.env, tasks=task, num_views=min(config.env.num_views, len(task.frames)))
     try:
-        _, info = env.reset(seed=seed)
-        first = dict(info["metrics"])
-        expert = None
-        if policy == "expert":
-            from expert.policy import ExpertPolicy
-
-            expert = ExpertPolicy(seed=seed)
-        actions, reasons, reward, valid = [], [], 0.0, True
-        while True:
-            target = env.unwrapped.task.target  # privileged: only the expert reads it
-            text = NOOP_ACTION if expert is None else expert.act(env.unwrapped.state, target, info["turns_left"],
-                                                                   env.unwrapped.task.symmetry)
-            _, reward, terminated, truncated, info = env.step(text)
-            actions.append(text)
-            if not info["action"]["valid"]:
-                valid = False
-                reasons.append(str(info["action"]["reason"]))
-            if terminated or truncated:
-                break
-        final = env.unwrapped.state
-        return EpisodeResult(final=PoseState(final.center.copy(), final.rotation.copy(), final.size.copy()),
-                             turns=int(info["turn"]), reward=float(reward), actions=actions, initial_metrics=first,
-                             final_metrics=dict(info["metrics"]), valid=valid, reasons=reasons)
+        rec = evaluation_episode(env, make_policy(policy, seed=seed), task, task.initial, task.initializer, seed)
     finally:
         env.close()
+    bad = [a for a in rec["action_info"] if not a["valid"]]
+    return EpisodeResult(final=PoseState.from_dict(rec["final_pose"]), turns=rec["turns"], reward=rec["reward"],
+                         actions=rec["actions"], initial_metrics=rec["initial_metrics"],
+                         final_metrics=rec["final_metrics"], valid=not bad, reasons=[str(a["reason"]) for a in bad])
 
 
 def _world_samples(asset: PlacedAsset, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -416,7 +407,7 @@ def main(argv=None) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "results.json").write_text(json.dumps({"config": config_to_dict(config), "capture": args.capture,
+        (out / "results.json").write_text(json.dumps({"config": to_dict(config), "capture": args.capture,
                                                       "policy": args.policy, "scenes": records, "summary": summary},
                                                      indent=1, default=float))
     return 0

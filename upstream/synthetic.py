@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gizmo_gym.errors import ConfigError
 from gizmo_gym.tasks.capture import DepthNoise, intrinsics, orbit_trajectory
 from gizmo_gym.tasks.meshes import ycb_category, ycb_display_name
 from gizmo_gym.tasks.scenes import FAMILIES, SceneLayout, build_layout
@@ -77,30 +78,25 @@ class SyntheticCaptureConfig:
     max_attempts: int = 16
 
     def __post_init__(self) -> None:
-        if isinstance(self.depth_noise, dict):
-            try:
-                self.depth_noise = DepthNoise(**self.depth_noise)
-            except TypeError as err:
-                raise CaptureError(f"capture.depth_noise: {err}") from None
         self.families = tuple(self.families)
         self.object_names = tuple(self.object_names)
         self.objects_per_scene = tuple(int(x) for x in self.objects_per_scene)
         bad = [f for f in self.families if f not in FAMILIES]
         if not self.families or bad:
-            raise CaptureError(f"capture.families: expected a non-empty subset of {list(FAMILIES)}, got {list(self.families)}")
+            raise ConfigError(f"synthetic.families: expected a non-empty subset of {list(FAMILIES)}, got {list(self.families)}")
         if not self.object_names:
-            raise CaptureError("capture.object_names: empty object pool")
+            raise ConfigError("synthetic.object_names: empty object pool")
         lo, hi = self.objects_per_scene
         if not 1 <= lo <= hi <= 30:
-            raise CaptureError(f"capture.objects_per_scene: expected 1 <= min <= max <= 30, got {[lo, hi]}")
+            raise ConfigError(f"synthetic.objects_per_scene: expected 1 <= min <= max <= 30, got {[lo, hi]}")
         if not 2 <= self.num_frames <= 400:
-            raise CaptureError(f"capture.num_frames: expected 2..400, got {self.num_frames}")
+            raise ConfigError(f"synthetic.num_frames: expected 2..400, got {self.num_frames}")
         if not (16 <= self.width <= 2048 and 16 <= self.height <= 2048):
-            raise CaptureError("capture.width/height: expected 16..2048 pixels")
+            raise ConfigError("synthetic.width/height: expected 16..2048 pixels")
         if not 0.0 <= self.speed_variation < 1.0:
-            raise CaptureError(f"capture.speed_variation: expected 0 <= a < 1 (speed stays positive), got {self.speed_variation}")
+            raise ConfigError(f"synthetic.speed_variation: expected 0 <= a < 1 (speed stays positive), got {self.speed_variation}")
         if self.speed_cycles < 1 or self.dense_factor < 1 or self.max_attempts < 1:
-            raise CaptureError("capture.speed_cycles, capture.dense_factor and capture.max_attempts must be >= 1")
+            raise ConfigError("synthetic.speed_cycles, synthetic.dense_factor and synthetic.max_attempts must be >= 1")
 
 
 @dataclass(eq=False)
@@ -163,7 +159,7 @@ def synthetic_capture(config: SyntheticCaptureConfig, scene_index: int) -> Synth
             break
     else:
         raise CaptureError(f"scene {scene_index}: no attempt of {config.max_attempts} sees an object in every frame; "
-                           "raise capture.max_attempts or lower capture.min_visible_px")
+                           "raise synthetic.max_attempts or lower synthetic.min_visible_px")
     n = len(layout.objects)
     ids = np.stack([np.where((lab >= 0) & (lab < n), lab, -1).astype(np.int32) for lab in sim.ids])
     capture = PosedCapture(depths=np.stack(sim.depths), intrinsics=k, poses=np.stack(sim.poses), colors=np.stack(sim.rgbs),

@@ -16,4 +16,5 @@ parse:
   keyframes: geometry
   min_points: 15
 generator: {kind: completion}
-env: {max_turns: 12, num_views: 1, image_size: 64, ortho: false, max_frames: 4}
+bridge: {max_frames: 4}       # views of each node kept in its task
+env: {max_turns: 12, num_views: 1, image_size: 64, ortho: false}  # gizmo_gym.env_config.EnvConfig

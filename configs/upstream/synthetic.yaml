@@ -27,6 +27,7 @@ parse:
   keyframes: geometry       # Eq. 1 at the project's defaults (delta 0.05 m, lambda 0.5, tau 30, threshold 0.5)
   threshold: 0.5
 generator: {kind: completion}
-env: {max_turns: 12, num_views: 1, image_size: 64, ortho: false, max_frames: 4}
+bridge: {max_frames: 4}       # views of each node kept in its task
+env: {max_turns: 12, num_views: 1, image_size: 64, ortho: false}  # gizmo_gym.env_config.EnvConfig
 compose: {snap: false, separate: false, include_supports: true}
 metrics: {scene_samples: 20000, object_samples: 2048, scene_fscore_m: 0.1, object_fscore: 0.05}

@@ -24,6 +24,7 @@ parse:                      # upstream.parse.ParseConfig (Eq. 1 keyframes, group
   keyframes: geometry
   min_points: 10
 generator: {kind: completion}
-env: {max_turns: 12, num_views: 1, image_size: 32, ortho: false, max_frames: 2}
+bridge: {max_frames: 2}       # views of each node kept in its task
+env: {max_turns: 12, num_views: 1, image_size: 32, ortho: false}  # gizmo_gym.env_config.EnvConfig
 compose: {snap: false, separate: false, include_supports: true}
 metrics: {scene_samples: 4000, object_samples: 512, scene_fscore_m: 0.1, object_fscore: 0.05}

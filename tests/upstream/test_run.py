@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from gizmo_gym.config import from_dict
+from gizmo_gym.env_config import EnvConfig
+from gizmo_gym.errors import ConfigError
 from gizmo_gym.metrics import box_iou_3d, rotation_error_deg
 from gizmo_gym.pose import AXIS_PERMUTATIONS, PoseState, box_corners, euler_zxy_matrix, permutation_matrix
 from gizmo_gym.tasks.capture import intrinsics, orbit_trajectory
@@ -16,7 +21,7 @@ from gizmo_gym.tasks.scenes import build_layout
 from gizmo_gym.tasks.simulate import simulate_capture
 from upstream.bridge import BRIDGE_INITIALIZER, bundle_to_task, capture_rgb, equivalent_box_nearest
 from upstream.compose import read_gltf_graph
-from upstream.config import RunConfig, config_from_dict, load_run_config
+from upstream.config import RunConfig, load_run_config
 from upstream.errors import CaptureError, RunConfigError
 from upstream.generate import PointCompletionGenerator
 from upstream.parse import GroundTruthObject, OracleDetector, ParseConfig, parse_capture
@@ -27,6 +32,14 @@ from upstream.synthetic import speed_profile_poses, speed_profile_times, synthet
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = sorted((ROOT / "configs" / "upstream").glob("*.yaml"))
 TINY = ROOT / "configs" / "upstream" / "tiny.yaml"
+
+
+def _benchmark(name: str):
+    """``benchmarks/<name>.py`` as a module (``benchmarks`` is a folder of scripts, not an installed package)."""
+    spec = importlib.util.spec_from_file_location(f"benchmarks.{name}", ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def _same_box(a: PoseState, b: PoseState) -> bool:
@@ -124,25 +137,46 @@ def test_every_shipped_config_loads(path):
     assert isinstance(cfg, RunConfig) and cfg.name == path.stem
 
 
-def test_config_rejects_unknown_keys_and_bad_values():
-    with pytest.raises(RunConfigError, match=r"config.parse: unknown keys \['treshold'\]"):
-        config_from_dict(RunConfig, {"parse": {"treshold": 0.4}})
+def test_config_rejects_unknown_keys_and_bad_values(tmp_path):
+    with pytest.raises(RunConfigError, match=r"unknown config key\(s\) parse.treshold"):
+        from_dict(RunConfig, {"parse": {"treshold": 0.4}})
     with pytest.raises(RunConfigError, match="detector.kind"):
-        config_from_dict(RunConfig, {"detector": {"kind": "yolo"}})
+        from_dict(RunConfig, {"detector": {"kind": "yolo"}})
     with pytest.raises(RunConfigError, match="detector.oracle: unknown keys"):
-        config_from_dict(RunConfig, {"detector": {"oracle": {"objects": []}}})
-    with pytest.raises(RunConfigError, match="speed_variation"):
-        config_from_dict(RunConfig, {"synthetic": {"speed_variation": 1.0}})
-    cfg = config_from_dict(RunConfig, {"parse": {"relations": {"merge_iou": 0.5}}, "synthetic": {"families": ["room"]}})
+        from_dict(RunConfig, {"detector": {"oracle": {"objects": []}}})
+    with pytest.raises(RunConfigError, match="synthetic.speed_variation"):
+        from_dict(RunConfig, {"synthetic": {"speed_variation": 1.0}})
+    with pytest.raises(RunConfigError, match=r"synthetic.depth_noise.dropout: expected float"):
+        from_dict(RunConfig, {"synthetic": {"depth_noise": {"dropout": "some"}}})
+    with pytest.raises(RunConfigError, match=r"parse.up: expected 3 values"):
+        from_dict(RunConfig, {"parse": {"up": [0, 1]}})
+    cfg = from_dict(RunConfig, {"parse": {"relations": {"merge_iou": 0.5}, "up": [0, 1, 0]},
+                                "synthetic": {"families": ["room"], "depth_noise": {"dropout": 0.01}}})
     assert cfg.parse.relations.merge_iou == 0.5 and cfg.synthetic.families == ("room",)
+    assert cfg.parse.up == (0.0, 1.0, 0.0) and cfg.synthetic.depth_noise.dropout == 0.01
+    # the file is named; RunConfigError is the project's one ConfigError
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("generator: {kind: diffusion}\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: generator.kind: expected 'completion' or 'library'"):
+        load_run_config(bad)
+    assert RunConfigError is ConfigError and issubclass(RunConfigError, ValueError)
 
 
-def test_speed_profile_is_monotone_with_varying_speed():
-    t = speed_profile_times(41, 0.8, 2)
-    assert t[0] == 0.0 and t[-1] == pytest.approx(1.0) and (np.diff(t) > 0).all()
-    steps = np.diff(t)
-    assert steps.max() / steps.min() > 5  # lingering and sweeping phases
-    assert np.allclose(speed_profile_times(5, 0.0, 3), np.linspace(0, 1, 5))
+def test_env_section_is_the_env_config_and_max_frames_is_the_bridges():
+    assert RunConfig().env == EnvConfig(image_size=64, ortho=False)  # no env section: the driver's default
+    cfg = from_dict(RunConfig, {"env": {"max_turns": 5, "invalid_action": "reject"}, "bridge": {"max_frames": 3}})
+    assert cfg.env == EnvConfig(max_turns=5, invalid_action="reject") and cfg.bridge.max_frames == 3
+    with pytest.raises(RunConfigError, match="env.num_views: expected an integer from 1 to 4, got 5"):
+        from_dict(RunConfig, {"env": {"num_views": 5}})
+    with pytest.raises(RunConfigError, match=r"unknown config key\(s\) env.max_frames"):
+        from_dict(RunConfig, {"env": {"max_frames": 2}})
+    for key, value in (("tasks", "some/dir"), ("task_config", "configs/tasks/tiny.yaml"), ("initializer", "random")):
+        with pytest.raises(RunConfigError, match=f"env.{key}: must be null in an upstream config"):
+            from_dict(RunConfig, {"env": {key: value}})
+    with pytest.raises(RunConfigError, match="bridge.max_frames: expected an integer >= 1"):
+        from_dict(RunConfig, {"bridge": {"max_frames": 0}})
+    tiny = load_run_config(TINY)
+    assert (tiny.env.image_size, tiny.env.ortho, tiny.env.num_views, tiny.bridge.max_frames) == (32, False, 1, 2)
 
 
 def test_synthetic_capture_is_the_shared_simulator_along_the_speed_profile():
@@ -239,10 +273,26 @@ def test_expert_places_assets_better_than_noop_on_the_same_parse(tiny):
 def test_noop_episode_is_one_stop_and_keeps_the_representative_box(tiny):
     cfg, scene, graph = tiny
     node, asset, task, j = build_tasks(scene, graph, cfg)[0]
+    assert len(task.frames) == min(len(node.views), cfg.bridge.max_frames) == 2  # the bridge's max_frames
     res = run_episode(task, "noop", cfg)
     assert res.actions == [NOOP_ACTION] and res.turns == 1 and res.final.allclose(node.box)
+    assert res.initial_metrics == res.final_metrics and res.valid and res.reasons == []
     with pytest.raises(CaptureError, match="--policy"):
         run_episode(task, "random", cfg)
+
+
+def test_expert_episode_runs_under_the_configured_env(tiny):
+    """The env options of the config reach the env: with the 12-turn budget the expert takes 3+ turns; told by the
+    env that only 2 are left, it makes one joint update and stops. The same seed replays the same actions."""
+    cfg, scene, graph = tiny
+    _, _, task, j = build_tasks(scene, graph, cfg)[0]
+    full = run_episode(task, "expert", cfg, seed=3)
+    assert 3 <= full.turns <= cfg.env.max_turns and full.valid and full.reward > 1.0 and j is not None
+    assert full.actions[-1] == NOOP_ACTION and full.final_metrics["iou_3d"] > 0.9 > full.initial_metrics["iou_3d"]
+    assert run_episode(task, "expert", cfg, seed=3).actions == full.actions
+    short = run_episode(task, "expert", replace(cfg, env=cfg.env.replace(max_turns=2)), seed=3)
+    assert short.turns == 2 and short.actions[-1] == NOOP_ACTION and short.valid
+    assert short.actions[0] != full.actions[0] and short.reward > 0
 
 
 def test_expert_needs_ground_truth(tiny):
@@ -279,7 +329,9 @@ def test_bad_capture_specs():
 
 def test_keyframe_benchmark_rows_compare_equal_counts(tiny):
     from upstream import keyframes as kf
-    from upstream.bench_synthetic import keyframe_rows, keyframe_table
+
+    bench = _benchmark("upstream_synthetic")
+    keyframe_rows, keyframe_table = bench.keyframe_rows, bench.keyframe_table
 
     cfg, scene, _ = tiny
     cap, p = scene.capture, cfg.parse

@@ -12,9 +12,9 @@ the same traversal on it; it gives the same keyframes (checked per row), and ``s
 incremental selection's time as a fraction of it. The time to read the depth files is printed as a
 second reference.
 
-Usage::
+Usage (from the repository root; or ``python benchmarks/upstream_keyframes.py ...``)::
 
-    python -m upstream.bench_keyframes --root ../shared/realdata/7scenes --out docs/upstream_keyframes_7scenes.json
+    python -m benchmarks.upstream_keyframes --root ../shared/realdata/7scenes --out docs/upstream_keyframes_7scenes.json
 """
 
 from __future__ import annotations
@@ -105,7 +105,8 @@ def to_markdown(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.upstream_keyframes", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--root", default=str(Path(__file__).resolve().parents[1] / ".." / "shared" / "realdata" / "7scenes"))
     ap.add_argument("--thresholds", default="0.3,0.4,0.5,0.6", help="comma-separated similarity thresholds")
     ap.add_argument("--downsample", type=int, default=2, help="depth subsampling factor (intrinsics follow)")

@@ -10,9 +10,10 @@
    scene Chamfer (squared, both directions summed), the same three on matched objects only (placement
    without detection errors), BBox IoU, object CD / F-Score.
 
-Means over scenes are reported with the per-scene rows in the JSON. Usage::
+Means over scenes are reported with the per-scene rows in the JSON. Usage (from the repository root; or
+``python benchmarks/upstream_synthetic.py ...``)::
 
-    python -m upstream.bench_synthetic --config configs/upstream/synthetic.yaml --thresholds 0.5,0.6,0.7 \\
+    python -m benchmarks.upstream_synthetic --config configs/upstream/synthetic.yaml --thresholds 0.5,0.6,0.7 \\
         --out docs/upstream_synthetic.json
 """
 
@@ -26,13 +27,16 @@ from pathlib import Path
 
 import numpy as np
 
+from gizmo_gym.config import to_dict
 from upstream import keyframes as kf
-from upstream.config import config_to_dict, load_run_config
+from upstream.config import load_run_config
 from upstream.parse import parse_capture
 from upstream.run import load_scenes, make_detector, object_nodes, run_scene
 from upstream.scene_metrics import detection_metrics
 
-__all__ = ["keyframe_rows", "loop_rows", "main"]
+__all__ = ["keyframe_rows", "loop_rows", "keyframe_table", "loop_table", "main"]
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _det(scene, graph) -> dict:
@@ -115,8 +119,9 @@ def loop_table(records) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", default="configs/upstream/synthetic.yaml")
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.upstream_synthetic", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default=str(ROOT / "configs" / "upstream" / "synthetic.yaml"))
     ap.add_argument("--capture", default="synthetic", help="synthetic | synthetic:I | synthetic:I-J")
     ap.add_argument("--thresholds", default="0.5,0.6,0.7", help="comma-separated Eq. 1 thresholds")
     ap.add_argument("--out", default=None, help="write every row as JSON here")
@@ -137,7 +142,7 @@ def main(argv=None) -> int:
     print(keyframe_table(kf_rows, thresholds))
     print(loop_table(loop_recs))
     if args.out:
-        Path(args.out).write_text(json.dumps({"config": config_to_dict(config), "thresholds": thresholds,
+        Path(args.out).write_text(json.dumps({"config": to_dict(config), "thresholds": thresholds,
                                               "capture_s": cap_s, "keyframes": kf_rows, "loop": loop_recs},
                                              indent=1, default=float))
     return 0
