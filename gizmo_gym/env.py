@@ -78,6 +78,13 @@ class GizmoPlacementEnv(gym.Env):
         exclude_symmetric: skip tasks with a symmetry annotation (the paper's RL setting).
         asset_points: surface samples of the asset used for ADD-SB.
         render_mode: None or ``"rgb_array"`` (one labelled composite of the current images).
+
+    The options and their ranges are those of ``gizmo_gym.env_config.EnvConfig`` (``make_env`` builds the
+    env from one); the read-only ``task_source``, ``task_config`` and ``num_tasks`` say where tasks come from.
+
+    Raises:
+        ConfigError: an option outside its range (checked by ``EnvConfig.validate``).
+        TaskError: an empty task source, or a task file that does not load.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}

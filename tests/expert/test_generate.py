@@ -202,3 +202,23 @@ def test_worker_count_does_not_change_the_data(generated, tmp_path):
     cfg2 = tiny_cfg(workers=2)
     generate(cfg2, tmp_path, progress=False)
     assert load_conversations(tmp_path)["metrics"] == ds["metrics"]
+
+
+def test_dataset_card_reads_the_image_size_under_env(generated):
+    from expert.stats import summarize, to_markdown
+
+    cfg, out, ds = generated
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["config"]["env"]["image_size"] == 64 and "image_size" not in manifest["config"]
+    assert "(1 workers, 64 px)" in to_markdown(summarize(ds), manifest)
+    old = {**manifest, "config": {"workers": 2, "image_size": 448}}  # a set written before env: existed
+    assert "(2 workers, 448 px)" in to_markdown(summarize(ds), old)
+
+
+def test_episode_cli_reports_a_bad_image_size_as_a_usage_error(tmp_path, capsys):
+    from expert.__main__ import main as episode_main
+
+    with pytest.raises(SystemExit) as exit_:
+        episode_main(["--out", str(tmp_path / "ep"), "--image-size", "8"])
+    assert exit_.value.code == 2 and "env.image_size: expected an integer from 32 to 2048, got 8" in capsys.readouterr().err
+    assert not (tmp_path / "ep").exists()
