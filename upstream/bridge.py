@@ -24,7 +24,7 @@ import numpy as np
 import trimesh
 
 from gizmo_gym.metrics import rotation_error_deg
-from gizmo_gym.pose import AXIS_PERMUTATIONS, PoseState, permutation_matrix
+from gizmo_gym.pose import AXIS_PERMUTATIONS, PoseState, orthonormalize, permutation_matrix
 from gizmo_gym.tasks.format import Frame, Task
 from upstream.capture import PosedCapture
 from upstream.errors import CaptureError
@@ -98,8 +98,7 @@ def bundle_frames(bundle: EvidenceBundle, capture: PosedCapture, max_frames: int
 def _rigid(c2w: np.ndarray) -> np.ndarray:
     """Re-orthonormalise a tracker's nearly rigid pose (7-Scenes rotations are off by up to 4e-4)."""
     t = np.asarray(c2w, dtype=np.float64).copy()
-    u, _, vt = np.linalg.svd(t[:3, :3])
-    t[:3, :3] = u @ vt
+    t[:3, :3] = orthonormalize(t[:3, :3])
     t[3] = [0.0, 0.0, 0.0, 1.0]
     return t
 

@@ -22,7 +22,7 @@ import numpy as np
 from scipy import ndimage
 
 from gizmo_gym.pose import PoseState, euler_zxy_matrix
-from gizmo_gym.tasks.capture import backproject
+from gizmo_gym.tasks.capture import backproject, box_of_mask
 from upstream.capture import PosedCapture
 from upstream.errors import CaptureError
 from upstream.geometry import box_heights, cluster_points, gravity_box, support_heights, up_frame
@@ -62,11 +62,8 @@ class Detector(Protocol):
         ...
 
 
-def box2d_of_mask(mask: np.ndarray) -> np.ndarray:
-    """``[x1, y1, x2, y2]`` (exclusive) of a non-empty mask."""
-    rows = np.flatnonzero(mask.any(axis=1))
-    cols = np.flatnonzero(mask.any(axis=0))
-    return np.array([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1], dtype=np.float64)
+box2d_of_mask = box_of_mask
+"""``[x1, y1, x2, y2]`` (x2, y2 exclusive) of a mask: ``gizmo_gym.tasks.capture.box_of_mask`` under its old name."""
 
 
 @dataclass
@@ -155,7 +152,7 @@ class GeometricDetector:
         if self.stride > 1:  # fill the skipped pixels of the mask's neighbourhood
             mask = ndimage.binary_dilation(mask, np.ones((self.stride, self.stride), bool)) & (depth > 0)
         score = float(1.0 - np.exp(-len(cp) / (4.0 * self.min_points)))
-        return Observation(frame=frame, category="object", score=score, box2d=box2d_of_mask(mask),
+        return Observation(frame=frame, category="object", score=score, box2d=box_of_mask(mask),
                            box3d=box, mask=mask, points=cp)
 
 
@@ -218,7 +215,7 @@ class OracleDetector:
                 cat = str(rng.choice([c for c in cats if c != cat]))
             pts, _ = backproject(depth, k, c2w, mask)
             score = float(np.clip(0.6 + 0.4 * min(1.0, mask.sum() / 2000.0) - 0.1 * rng.random(), 0, 1))
-            out.append(Observation(frame, cat, score, box2d_of_mask(mask), box, mask, pts))
+            out.append(Observation(frame, cat, score, box_of_mask(mask), box, mask, pts))
         for _ in range(rng.poisson(self.false_positives)):
             fp = self._false_positive(rng, depth, k, c2w, cats, u)
             if fp is not None:
@@ -248,4 +245,4 @@ class OracleDetector:
             return None
         box = gravity_box(pts, u[:, 2], quantile=0.05)
         cat = str(rng.choice(cats)) if cats else "object"
-        return cat, float(0.2 + 0.4 * rng.random()), box2d_of_mask(m), box, m, pts
+        return cat, float(0.2 + 0.4 * rng.random()), box_of_mask(m), box, m, pts

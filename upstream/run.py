@@ -46,7 +46,7 @@ import numpy as np
 
 from gizmo_gym.config import to_dict
 from gizmo_gym.pose import PoseState, transform_points
-from gizmo_gym.tasks.meshes import sample_surface
+from gizmo_gym.tasks.meshes import sample_surface, triangle_areas
 from upstream.bridge import bundle_to_task
 from upstream.capture import PosedCapture, load_7scenes
 from upstream.compose import PlacedAsset, compose_scene, separate_objects, snap_to_supporters, write_gltf
@@ -264,13 +264,13 @@ def score_scene(truth: SyntheticCapture, nodes: list[EvidenceBundle], placed: li
     det = detection_metrics([n.box for n in nodes], [n.score for n in nodes], gt_boxes)
     rng = np.random.default_rng(m.seed)
     # scene surfaces: the same total sample count on both sides, spread over objects by surface area
-    gt_area = [float(_mesh_area(v, f)) for v, f in truth.object_meshes]
+    gt_area = [float(triangle_areas(v, f).sum()) for v, f in truth.object_meshes]
     gt_obj = [_true_points(truth, j, m.object_samples, m.seed) for j in range(len(truth.objects))]
     gt_scene = np.concatenate([sample_surface(v, f, c, rng) for (v, f), c in
                                zip(truth.object_meshes, _area_split(m.scene_samples, gt_area))])
     out = {"n_true": len(truth.objects), "n_nodes": len(nodes), **det}
     if placed:
-        pr_area = [float(_mesh_area(transform_points(a.pose, np.asarray(a.mesh.vertices)), np.asarray(a.mesh.faces)))
+        pr_area = [float(triangle_areas(transform_points(a.pose, np.asarray(a.mesh.vertices)), np.asarray(a.mesh.faces)).sum())
                    for a in placed]
         pr_scene = np.concatenate([_world_samples(a, c, rng) for a, c in zip(placed, _area_split(m.scene_samples, pr_area))])
         pr_obj = [_world_samples(a, m.object_samples, rng) for a in placed]
@@ -291,11 +291,6 @@ def score_scene(truth: SyntheticCapture, nodes: list[EvidenceBundle], placed: li
     out["bbox_iou"] = bbox_iou(pr_obj, gt_obj, pairs)
     out.update(object_metrics(pr_obj, gt_obj, pairs, m.object_fscore))
     return out
-
-
-def _mesh_area(v: np.ndarray, f: np.ndarray) -> float:
-    tri = np.asarray(v, float)[np.asarray(f)]
-    return float(0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
 
 
 def run_scene(scene: SceneInput, policy: str, config: RunConfig, *, graph: SceneGraph | None = None,

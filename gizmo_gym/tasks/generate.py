@@ -34,7 +34,7 @@ from gizmo_gym.tasks.initializers import INITIALIZERS, InitializerConfig, make_i
 from gizmo_gym.tasks.meshes import COLOR_NAMES, YCB_LICENSE, procedural_colors, sample_surface, ycb_category, ycb_display_name, ycb_symmetry
 from gizmo_gym.tasks.mismatch import MISMATCHES, make_asset
 from gizmo_gym.tasks.scenes import FAMILIES, SceneLayout, build_layout, default_object_pool
-from gizmo_gym.tasks.simulate import simulate_capture
+from gizmo_gym.tasks.simulate import SimulatedCapture, simulate_capture
 
 __all__ = ["TaskGenConfig", "default_config", "generate_task", "generate_scene", "Scene", "generate_block", "worker_init",
            "observed_target_points", "GENERATOR_VERSION"]
@@ -205,28 +205,20 @@ def default_config() -> TaskGenConfig:
 # scenes
 
 
-@dataclass
-class Scene:
-    """One generated scene, shared by ``targets_per_scene`` tasks (its arrays are read-only).
+@dataclass(eq=False)
+class Scene(SimulatedCapture):
+    """One generated scene, shared by ``targets_per_scene`` tasks: its simulated capture (the fields of
+    ``simulate.SimulatedCapture``: ``K``, ``poses``, ``rgbs``, noisy ``depths``, raw instance ``ids``, per-frame
+    object pixel counts ``visible``, fused ``points`` / ``colors``; all read-only) plus:
 
     Attributes:
         index, attempt: the scene index and the redraw that produced it.
         layout: the ``SceneLayout``.
-        K, poses, rgbs, depths, ids, visible, points, colors: the simulated capture
-            (``simulate.SimulatedCapture``: noisy depth, raw instance ids, per-frame object pixel counts, fused cloud).
         targets: object indices with a frame of at least ``min_visible_px`` pixels, most visible first.
     """
 
     index: int
     layout: SceneLayout
-    K: np.ndarray
-    poses: list[np.ndarray]
-    rgbs: list[np.ndarray]
-    depths: list[np.ndarray]
-    ids: list[np.ndarray]
-    points: np.ndarray
-    colors: np.ndarray
-    visible: np.ndarray
     targets: list[int]
     attempt: int
 
@@ -237,7 +229,7 @@ _CACHE: "OrderedDict[tuple, Scene]" = OrderedDict()
 def generate_scene(config: TaskGenConfig, scene_index: int) -> Scene:
     """Build (or fetch from the per-process cache) scene ``scene_index`` of ``config``.
 
-    A scene where no object reaches ``min_visible_px`` in some frame is redrawn (attempt ``a`` draws from
+    A scene where no object reaches ``min_visible_px`` in any frame (no target) is redrawn (attempt ``a`` draws from
     ``default_rng([base_seed, scene_index, a, SCENE_STREAM])``), at most ``SCENE_ATTEMPTS`` times.
     """
     key = (config.scene_fingerprint(), scene_index)
@@ -272,8 +264,7 @@ def _build_scene(config: TaskGenConfig, scene_index: int, attempt: int) -> Scene
     targets = [int(i) for i in np.argsort(-score, kind="stable") if score[i] > 0]
     for a in (*sim.rgbs, *sim.depths, *sim.ids, sim.points, sim.colors):  # shared by every task of the scene: never mutate
         a.setflags(write=False)
-    return Scene(scene_index, layout, K, sim.poses, sim.rgbs, sim.depths, sim.ids, sim.points, sim.colors, sim.visible,
-                 targets, attempt)
+    return Scene(**vars(sim), index=scene_index, layout=layout, targets=targets, attempt=attempt)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ __all__ = [
     "category_members",
     "canonicalize",
     "sample_surface",
+    "triangle_areas",
     "vertex_normals",
     "detect_symmetry",
     "ycb_symmetry",
@@ -180,10 +181,16 @@ def ycb_frame(name: str) -> np.ndarray:
     return r
 
 
+def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area of every triangle (F,) of a mesh; ``.sum()`` is its surface area."""
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` points uniformly distributed (by area) on the triangle surface."""
     tri = np.asarray(vertices, dtype=np.float64)[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = triangle_areas(vertices, faces)
     total = area.sum()
     if not total > 0:
         raise TaskError("asset_faces: mesh has zero surface area")

@@ -279,7 +279,7 @@ def test_bad_inputs_raise_capture_errors():
 def test_7scenes_keyframes_follow_the_full_matrix_and_beat_one_frame():
     """On real depth (holes, noise, tracker poses) the incremental selection keeps exactly the frames the
     traversal rule picks on the full similarity matrix. Every 5th frame: the camera comes back to places
-    it has seen, so comparing with the last keyframe only would not do. Speed: ``upstream.bench_keyframes``."""
+    it has seen, so comparing with the last keyframe only would not do. Speed: ``python -m benchmarks.upstream_keyframes``."""
     from upstream.capture import load_7scenes
 
     cap = load_7scenes(REALDATA, step=5, max_frames=60, downsample=4)

@@ -19,7 +19,8 @@ from gizmo_gym.tasks.capture import intrinsics, orbit_trajectory
 from gizmo_gym.tasks.format import validate_task
 from gizmo_gym.tasks.scenes import build_layout
 from gizmo_gym.tasks.simulate import simulate_capture
-from upstream.bridge import BRIDGE_INITIALIZER, bundle_to_task, capture_rgb, equivalent_box_nearest
+from upstream.bridge import BRIDGE_INITIALIZER, bundle_frames, bundle_to_task, capture_rgb, equivalent_box_nearest
+from upstream.capture import PosedCapture
 from upstream.compose import read_gltf_graph
 from upstream.config import RunConfig, load_run_config
 from upstream.errors import CaptureError, RunConfigError
@@ -88,6 +89,25 @@ def test_bundle_to_task_frames_poses_and_validity(world):
     free = bundle_to_task(node, cap, asset, scene_points=pts, scene_colors=np.zeros((10, 3), np.uint8), task_id="t1")
     assert free.target.allclose(free.initial) and free.provenance["scored"] is False
     assert len(free.object_points) == len(node.points)
+
+
+def test_bundle_frames_reorthonormalise_tracker_poses(world):
+    """A tracker's pose whose rotation is off by ~1e-4 (7-Scenes) becomes the nearest proper rotation."""
+    cap, gt, ids = world
+    graph = parse_capture(cap, OracleDetector([GroundTruthObject(c, b, k) for c, b, k in gt], ids, seed=0),
+                          ParseConfig(), keyframes=[0, 3, 6, 9])
+    node = graph.nodes[0]
+    noisy = cap.poses.copy()
+    noisy[:, :3, :3] += np.random.default_rng(0).normal(0, 1e-4, (len(cap), 3, 3))
+    noisy[:, 3] = [1e-5, 0.0, 0.0, 1.0]  # a non-affine last row is replaced too
+    skew = PosedCapture(cap.depths, cap.intrinsics, noisy, cap.colors, name=cap.name)
+    frames = bundle_frames(node, skew, max_frames=4)
+    assert len(frames) >= 2
+    for f in frames:
+        r = f.cam_to_world[:3, :3]
+        assert np.abs(r.T @ r - np.eye(3)).max() < 1e-12 and np.linalg.det(r) > 0
+        assert f.cam_to_world[3].tolist() == [0.0, 0.0, 0.0, 1.0]
+        assert min(np.abs(r - noisy[v, :3, :3]).max() for v in node.views) < 5e-4  # the nearest rotation
 
 
 def test_bundle_to_task_rejects_bad_input(world):
