@@ -1,12 +1,9 @@
-"""``tile_images``: the grid layout, the fill of the empty cells, and its docstring example."""
-
-import doctest
+"""``tile_images``: the grid layout and the fill of the empty cells (its docstring example: tests/test_doctests.py)."""
 
 import numpy as np
 import pytest
 
 from gizmo_gym.render import tile_images
-from gizmo_gym.render import tiling
 
 
 def _img(v, h=3, w=2):
@@ -36,8 +33,3 @@ def test_rejects_mismatched_or_no_images():
         tile_images([])
     with pytest.raises(ValueError, match="per_row"):
         tile_images([_img(0)], per_row=0)
-
-
-def test_docstring_example_runs():
-    result = doctest.testmod(tiling)
-    assert result.attempted == 2 and result.failed == 0
