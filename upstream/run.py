@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -45,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from gizmo_gym.config import to_dict
+from gizmo_gym.errors import GizmoError
 from gizmo_gym.pose import PoseState, transform_points
 from gizmo_gym.tasks.meshes import sample_surface, triangle_areas
 from upstream.bridge import bundle_to_task
@@ -388,6 +390,14 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=None, help="YAML RunConfig (configs/upstream/*.yaml); default: built-in")
     ap.add_argument("--out", default=None, help="write graphs, scenes and results.json here")
     args = ap.parse_args(argv)
+    try:
+        return _run(args)
+    except GizmoError as e:  # a config, capture or task the user can fix: one line, no traceback
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _run(args) -> int:
     config = load_run_config(args.config)
     records = []
     for scene in load_scenes(args.capture, config):

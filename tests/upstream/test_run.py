@@ -339,6 +339,17 @@ def test_cli_writes_graph_scene_and_results(tmp_path, capsys):
     assert "mean over scenes" in capsys.readouterr().out
 
 
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("env: {num_views: 9}\n")
+    for argv, msg in ((["--capture", "synthetic:0", "--config", str(bad)], "bad.yaml: env.num_views: expected an integer"),
+                      (["--capture", "synthetic:x"], "--capture synthetic:x: expected an index")):
+        assert main(argv + ["--policy", "noop", "--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and msg in err and err.count("\n") == 1
+    assert not (tmp_path / "out").exists()
+
+
 def test_bad_capture_specs():
     cfg = RunConfig()
     with pytest.raises(CaptureError, match="synthetic:"):
