@@ -4,11 +4,13 @@ It is the Qwen-VL ("ChatML") layout — ``<|im_start|>role\\n ... <|im_end|>`` w
 ``<|vision_start|><|image_pad|><|vision_end|>`` — plus a ``{% generation %}`` block around the assistant
 turns that carry a loss. An assistant message flagged ``"train": false`` (an injected DART error, paper
 Eq. 8 ``w_t = 0``) is rendered *outside* the block, so TRL's ``assistant_only_loss`` gives it no loss while
-it stays in the context. Assistant messages without the flag (or with ``None``, as Arrow fills missing fields) are trained.
+it stays in the context. Assistant messages without the flag (or with ``None``, as Arrow fills missing fields)
+are trained.
 
 The layout follows Qwen2.5-VL's own template (minus its default system prompt; the env's conversations
 always carry one), so it can be installed on a pretrained Qwen-VL processor (:func:`install_chat_template`).
-Newlines are emitted as ``{{ '\\n' }}`` expressions so that whitespace control never eats them. Imports nothing from ``gizmo_gym``.
+Newlines are emitted as ``{{ '\\n' }}`` expressions so that whitespace control never eats them. Imports nothing
+from ``gizmo_gym``.
 """
 
 from __future__ import annotations
@@ -46,7 +48,9 @@ CHAT_TEMPLATE = (
 """Jinja chat template (ChatML + Qwen-VL image markers + per-turn ``train`` masking)."""
 
 END_OF_TURN = "<|im_end|>"
-"""The token that closes every turn; generation stops on it."""
+"""The token that closes every turn (:data:`CHAT_TEMPLATE` writes it after each message): generation stops on
+it (:func:`trainers.generation.generate_turns`), a GRPO turn cut by the token cap is closed with it
+(:mod:`trainers.rollouts`), and the tiny tokenizer uses it as EOS (:mod:`trainers.tiny`)."""
 
 
 def install_chat_template(processor) -> None:

@@ -10,28 +10,26 @@ with the latest user turn), the images that fill its ``{"type": "image"}`` parts
 Every policy fits this: a scripted replay (:class:`ScriptedPolicy`), the privileged expert or ICP (they read
 ``env.unwrapped.task`` / ``info["pose"]`` and ignore the images), and :class:`VLMPolicy`, which renders the
 conversation with :data:`trainers.chat.CHAT_TEMPLATE` and samples (or decodes greedily) one turn with a
-per-turn token cap. ``act_batch`` runs several conversations at once (the VLM batches them).
+per-turn token cap through :func:`trainers.generation.generate_turns` (the token-level core it shares with
+the GRPO rollouts). ``act_batch`` runs several conversations at once (the VLM batches them). Nothing here
+parses actions: validity is the env's call (``gizmo_gym.actions.parse_action``).
 
-:func:`generate_turns` is the token-level core shared with ``trainers.grpo``: it continues given token
-sequences (with their images) by one turn and returns the new token ids, the sampler's log-probs of them
-(what TIS needs) and the decoded text. Nothing here parses actions: validity is the env's call
-(``gizmo_gym.actions.parse_action``).
+``Generation``, ``PolicyError``, ``encode_text`` and ``generate_turns`` live in :mod:`trainers.generation`
+and are re-exported here.
 """
 
 from __future__ import annotations
 
 import abc
-
 import random
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from gizmo_gym.errors import GizmoError
+from trainers.generation import Generation, PolicyError, encode_text, generate_turns
 
-
-class PolicyError(GizmoError, ValueError):
-    """A policy used with inputs it cannot act on (e.g. images that do not match the image parts)."""
+__all__ = ["Generation", "Policy", "PolicyError", "PolicyInput", "ScriptedPolicy", "VLMPolicy", "encode_text",
+           "generate_turns"]
 
 
 @dataclass
@@ -87,125 +85,6 @@ class ScriptedPolicy(Policy):
         text = self.actions[self._turn] if self._turn < len(self.actions) else self.fallback
         self._turn += 1
         return text
-
-
-@dataclass
-class Generation:
-    """One generated turn."""
-
-    token_ids: list[int]
-    """New tokens, including the end-of-turn token when the model emitted it."""
-    logprobs: list[float]
-    """Sampler log-probability of each new token under the distribution it was drawn from (after
-    temperature / top-k / top-p); for greedy decoding, of the untempered distribution."""
-    text: str
-    """Decoded text without special tokens (what goes to ``env.step``)."""
-    finished: bool
-    """Whether the model ended the turn itself (end-of-turn token) rather than hitting the token cap."""
-
-
-def encode_text(processor, text: str, images: list) -> list[int]:
-    """Token ids of rendered chat text whose image placeholders are expanded for ``images`` (in order)."""
-    if images:
-        return processor(text=[text], images=list(images), add_special_tokens=False)["input_ids"][0]
-    return processor.tokenizer(text, add_special_tokens=False)["input_ids"]
-
-
-def _image_inputs(processor, images: list, cache: dict | None):
-    """Pixel rows and grid of a list of images, memoised per image object in ``cache``."""
-    import torch
-
-    rows, grids = [], []
-    for img in images:
-        key = id(img)
-        if cache is not None and key in cache:
-            pv, grid = cache[key][1], cache[key][2]
-        else:
-            out = processor.image_processor(images=[img], return_tensors="pt")
-            pv, grid = out["pixel_values"], out["image_grid_thw"]
-            if cache is not None:
-                cache[key] = (img, pv, grid)  # keep img alive so its id() stays unique
-        rows.append(pv)
-        grids.append(grid)
-    return torch.cat(rows), torch.cat(grids)
-
-
-def generate_turns(model, processor, contexts: Sequence[Sequence[int]], images: Sequence[list],
-                   max_new_tokens: int, do_sample: bool = True, temperature: float = 0.7, top_p: float = 1.0,
-                   top_k: int = 0, image_cache: dict | None = None, generation_config=None) -> list[Generation]:
-    """Continue each token sequence by one assistant turn.
-
-    Args:
-        model: a transformers image-text-to-text model.
-        processor: its processor (tokenizer + image processor).
-        contexts: per conversation, the token ids so far, ending with the assistant generation prompt.
-        images: per conversation, every image whose placeholder occurs in its context, in order.
-        max_new_tokens: the per-turn token cap.
-        do_sample: sample (``True``) or decode greedily.
-        temperature: sampling temperature.
-        top_p: nucleus threshold (1.0 disables).
-        top_k: top-k (0 disables; transformers' own default would be 50, which TIS would then have to undo).
-        image_cache: optional dict reused across turns so each image is preprocessed once.
-        generation_config: a ready ``GenerationConfig`` (overrides the sampling arguments; max_new_tokens
-            still applies).
-
-    Returns:
-        One :class:`Generation` per context.
-    """
-    import torch
-    from transformers import GenerationConfig
-
-    if len(contexts) != len(images):
-        raise PolicyError(f"{len(contexts)} contexts but {len(images)} image lists")
-    if not contexts:
-        return []
-    tok = processor.tokenizer
-    image_token_id = model.config.image_token_id
-    end_ids = {tok.eos_token_id, tok.convert_tokens_to_ids("<|im_end|>")}
-    pad_id = tok.pad_token_id
-    width = max(len(c) for c in contexts)
-    input_ids = torch.full((len(contexts), width), pad_id, dtype=torch.long)
-    attention = torch.zeros((len(contexts), width), dtype=torch.long)
-    for i, ctx in enumerate(contexts):  # left padding
-        input_ids[i, width - len(ctx):] = torch.tensor(list(ctx), dtype=torch.long)
-        attention[i, width - len(ctx):] = 1
-    inputs = {"input_ids": input_ids, "attention_mask": attention}
-    flat = [img for imgs in images for img in imgs]
-    n_placeholders = int((input_ids == image_token_id).sum())
-    if flat:
-        pv, grid = _image_inputs(processor, flat, image_cache)
-        merge = getattr(processor.image_processor, "merge_size", 2) ** 2
-        if int(grid.prod(-1).sum()) // merge != n_placeholders:
-            raise PolicyError(f"{len(flat)} images give {int(grid.prod(-1).sum()) // merge} image tokens but the "
-                              f"contexts hold {n_placeholders} placeholders")
-        inputs["pixel_values"], inputs["image_grid_thw"] = pv, grid
-        inputs["mm_token_type_ids"] = (input_ids == image_token_id).long()
-    elif n_placeholders:
-        raise PolicyError(f"the contexts hold {n_placeholders} image placeholders but no images were given")
-    device = next(model.parameters()).device
-    inputs = {k: v.to(device) for k, v in inputs.items()}
-    if generation_config is None:
-        generation_config = GenerationConfig(
-            do_sample=do_sample, temperature=temperature if do_sample else None,
-            top_p=top_p if do_sample else None, top_k=top_k if do_sample else None,  # 0 = off (not the default 50)
-            pad_token_id=pad_id, eos_token_id=sorted(end_ids), suppress_tokens=[image_token_id],
-        )
-    with torch.no_grad():
-        out = model.generate(**inputs, generation_config=generation_config, max_new_tokens=max_new_tokens,
-                             output_scores=True, return_dict_in_generate=True, disable_compile=True)
-    new = out.sequences[:, width:]
-    logps = torch.stack([torch.log_softmax(s.float(), dim=-1) for s in out.scores], dim=1) if out.scores else None
-    results = []
-    for i in range(len(contexts)):
-        ids, lps, finished = [], [], False
-        for j, t in enumerate(new[i].tolist()):
-            ids.append(t)
-            lps.append(float(logps[i, j, t]))
-            if t in end_ids:
-                finished = True
-                break
-        results.append(Generation(ids, lps, tok.decode(ids, skip_special_tokens=True), finished))
-    return results
 
 
 class VLMPolicy(Policy):

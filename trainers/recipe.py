@@ -9,7 +9,8 @@
 - :func:`tis_weights` — truncated importance sampling: ``min(exp(logp_trainer - logp_sampler), C)`` per
   token, the correction for the rollout/trainer mismatch.
 
-``trainers.grpo`` uses these functions for the filter, the advantages and the TIS weights, and TRL's
+GRPO uses these functions for the filter (:mod:`trainers.rollouts`), the advantages and the TIS weights
+(:mod:`trainers.grpo_trainer`), and TRL's
 ``GRPOTrainer`` loss (``loss_type="dapo"``, ``epsilon``, ``epsilon_high``, ``delta``) for the objective;
 ``tests/trainers/test_grpo.py`` checks that TRL's loss equals :func:`dapo_loss`. Only ``torch`` is imported.
 """

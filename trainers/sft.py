@@ -19,35 +19,17 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from trainers.config import ConfigError, load_config, to_dict
-from trainers.warmup import ScriptedWarmup
+from trl import SFTConfig, SFTTrainer
 
-DEFAULT_LORA_TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+# LoraSettings, apply_overrides, latest_checkpoint and set_torch_threads live in trainers.common (shared with
+# trainers.grpo); importing them from here keeps working.
+from trainers.common import (FullWeightsResume, LoraSettings, apply_overrides, count_parameters, has_accelerator,
+                             latest_checkpoint, print_config, save_final, set_torch_threads)
+from trainers.config import ConfigError, load_config
+from trainers.warmup import ScriptedWarmup, scripted_warmup_dataset
 
-
-@dataclass
-class LoraSettings:
-    """PEFT LoRA settings; ``enabled: false`` means full fine-tuning."""
-
-    enabled: bool = False
-    """Train a LoRA adapter instead of all weights."""
-    r: int = 16
-    """LoRA rank."""
-    alpha: int = 32
-    """LoRA scaling alpha."""
-    dropout: float = 0.05
-    """Dropout on the LoRA path."""
-    target_modules: list[str] = field(default_factory=lambda: list(DEFAULT_LORA_TARGETS))
-    """Module names (suffixes) that get adapters; the defaults cover the language model's linear layers."""
-
-    def to_peft(self):
-        """The ``peft.LoraConfig`` (or ``None`` when disabled)."""
-        if not self.enabled:
-            return None
-        from peft import LoraConfig
-
-        return LoraConfig(r=self.r, lora_alpha=self.alpha, lora_dropout=self.dropout,
-                          target_modules=list(self.target_modules), task_type="CAUSAL_LM")
+__all__ = ["GizmoSFTTrainer", "LoraSettings", "SFTRunConfig", "apply_overrides", "build_trainer", "latest_checkpoint",
+           "load_dataset_dir", "main", "set_torch_threads", "train"]
 
 
 @dataclass
@@ -115,22 +97,18 @@ class SFTRunConfig:
     (:mod:`trainers.warmup`); real runs point ``dataset`` at ``expert.generate`` output instead."""
 
 
-def _sft_trainer_class():
-    from trl import SFTTrainer
+class GizmoSFTTrainer(FullWeightsResume, SFTTrainer):
+    """``SFTTrainer`` that logs the share of loss-bearing tokens per batch and resumes full fine-tuning
+    runs with every checkpoint weight (:class:`trainers.common.FullWeightsResume`)."""
 
-    class GizmoSFTTrainer(SFTTrainer):
-        """``SFTTrainer`` that also logs the share of loss-bearing tokens per batch."""
-
-        def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
-            labels, attention = inputs.get("labels"), inputs.get("attention_mask")
-            if labels is not None and attention is not None:
-                mode = "train" if self.model.training else "eval"
-                share = (labels != -100).sum().item() / max(int(attention.sum().item()), 1)
-                self._metrics[mode]["supervised_token_share"].append(share)
-            return super().compute_loss(model, inputs, return_outputs=return_outputs,
-                                        num_items_in_batch=num_items_in_batch)
-
-    return GizmoSFTTrainer
+    def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+        labels, attention = inputs.get("labels"), inputs.get("attention_mask")
+        if labels is not None and attention is not None:
+            mode = "train" if self.model.training else "eval"
+            share = (labels != -100).sum().item() / max(int(attention.sum().item()), 1)
+            self._metrics[mode]["supervised_token_share"].append(share)
+        return super().compute_loss(model, inputs, return_outputs=return_outputs,
+                                    num_items_in_batch=num_items_in_batch)
 
 
 def load_dataset_dir(path: str | Path):
@@ -163,8 +141,6 @@ def build_trainer(cfg: SFTRunConfig, train_dataset=None, model=None, processor=N
         processor: an already loaded processor (defaults to loading ``cfg.model``).
         callbacks: extra ``TrainerCallback`` objects.
     """
-    from trl import SFTConfig
-
     from trainers.models import load_model, load_processor
 
     processor = processor if processor is not None else load_processor(cfg.model)
@@ -193,34 +169,10 @@ def build_trainer(cfg: SFTRunConfig, train_dataset=None, model=None, processor=N
         dataloader_num_workers=cfg.dataloader_num_workers,
         report_to=cfg.report_to,
         seed=cfg.seed,
-        use_cpu=not _has_accelerator(),
+        use_cpu=not has_accelerator(),
     )
-    return _sft_trainer_class()(model=model, args=args, train_dataset=dataset, processing_class=processor,
-                                peft_config=cfg.lora.to_peft(), callbacks=callbacks)
-
-
-def _has_accelerator() -> bool:
-    import torch
-
-    return torch.cuda.is_available()
-
-
-def set_torch_threads(n: int | None) -> None:
-    """``torch.set_num_threads(n)`` when ``n`` is given (CPU runs)."""
-    if n is not None:
-        import torch
-
-        if n < 1:
-            raise ConfigError(f"torch_threads must be >= 1, got {n}")
-        torch.set_num_threads(n)
-
-
-def latest_checkpoint(output_dir: str | Path) -> str | None:
-    """The newest ``checkpoint-N`` directory in ``output_dir``, or ``None``."""
-    from transformers.trainer_utils import get_last_checkpoint
-
-    out = Path(output_dir)
-    return get_last_checkpoint(str(out)) if out.is_dir() else None
+    return GizmoSFTTrainer(model=model, args=args, train_dataset=dataset, processing_class=processor,
+                           peft_config=cfg.lora.to_peft(), callbacks=callbacks)
 
 
 def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
@@ -231,25 +183,18 @@ def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
     t0 = time.perf_counter()
     set_torch_threads(cfg.torch_threads)
     if train_dataset is None and cfg.scripted_warmup is not None and not Path(cfg.dataset).exists():
-        from trainers.warmup import scripted_warmup_dataset
-
         print(f"== recording {cfg.scripted_warmup.episodes} scripted warm-up episodes into {cfg.dataset}")
         scripted_warmup_dataset(cfg.scripted_warmup).save_to_disk(cfg.dataset)
     trainer = build_trainer(cfg, train_dataset=train_dataset)
-    model = trainer.model
-    n_train = sum(p.numel() for p in model.parameters() if p.requires_grad)
-    n_total = sum(p.numel() for p in model.parameters())
+    n_train, n_total = count_parameters(trainer.model)
     print(f"== trainers.sft: {cfg.model} | trainable {n_train:,} / {n_total:,} parameters "
           f"({'LoRA' if cfg.lora.enabled else 'full fine-tuning'})")
-    for k, v in to_dict(cfg).items():
-        print(f"   {k:28s} {v}")
+    print_config(cfg)
     resume = latest_checkpoint(cfg.output_dir) if cfg.resume else None
     if resume:
         print(f"== resuming from {resume}")
     result = trainer.train(resume_from_checkpoint=resume)
-    final = Path(cfg.output_dir) / "final"
-    trainer.save_model(str(final))
-    trainer.processing_class.save_pretrained(str(final))
+    final = save_final(trainer, cfg.output_dir)
     history = trainer.state.log_history
     summary = {
         "global_step": trainer.state.global_step,
@@ -277,23 +222,6 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     cfg = apply_overrides(load_config(args.config, SFTRunConfig), args.set)
     return train(cfg)
-
-
-def apply_overrides(cfg, pairs: list[str]):
-    """Return ``cfg`` with ``KEY=VALUE`` overrides applied (values parsed as YAML, checked like the file)."""
-    import yaml
-
-    from trainers.config import from_dict
-
-    if not pairs:
-        return cfg
-    data = to_dict(cfg)
-    for pair in pairs:
-        if "=" not in pair:
-            raise ConfigError(f"override {pair!r} is not KEY=VALUE")
-        key, value = pair.split("=", 1)
-        data[key] = yaml.safe_load(value)
-    return from_dict(type(cfg), data)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ import json
 import random
 from pathlib import Path
 
-from trainers.chat import CHAT_TEMPLATE
+from trainers.chat import CHAT_TEMPLATE, END_OF_TURN
 
 SPECIAL_TOKENS = [
     "<|endoftext|>",
@@ -132,7 +132,7 @@ def build_tokenizer(vocab_size: int = 1024, seed: int = 0):
     bpe.train_from_iterator(_tokenizer_corpus(seed=seed), trainer=trainer)
     tok = PreTrainedTokenizerFast(
         tokenizer_object=bpe,
-        eos_token="<|im_end|>",
+        eos_token=END_OF_TURN,
         pad_token="<|endoftext|>",
         padding_side="left",
         extra_special_tokens={"image_token": "<|image_pad|>", "video_token": "<|video_pad|>",
@@ -212,7 +212,7 @@ def build_model(tokenizer, seed: int = 0):
 
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SPECIAL_TOKENS}
     text = dict(TEXT_CONFIG, vocab_size=len(tokenizer), bos_token_id=ids["<|endoftext|>"],
-                eos_token_id=ids["<|im_end|>"], pad_token_id=ids["<|endoftext|>"])
+                eos_token_id=ids[END_OF_TURN], pad_token_id=ids["<|endoftext|>"])
     config = Qwen2_5_VLConfig(
         text_config=text,
         vision_config=dict(VISION_CONFIG),
@@ -224,7 +224,7 @@ def build_model(tokenizer, seed: int = 0):
     )
     torch.manual_seed(seed)
     model = Qwen2_5_VLForConditionalGeneration(config)
-    model.generation_config.eos_token_id = ids["<|im_end|>"]
+    model.generation_config.eos_token_id = ids[END_OF_TURN]
     model.generation_config.pad_token_id = ids["<|endoftext|>"]
     model.generation_config.bos_token_id = ids["<|endoftext|>"]
     return model

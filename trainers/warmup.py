@@ -4,7 +4,8 @@ A random-init model never emits a valid action, so GRPO needs an SFT warm start.
 expert data of ``python -m expert.generate``; this module makes a small stand-in straight from
 ``GizmoPlacement-v0`` for the tiny demo: each episode takes a random number of small random ``update_pose``
 edits (written by ``gizmo_gym.actions.format_action``) and then ``stop``, and is recorded with the env's
-own conversation builder. A policy fine-tuned on it writes valid actions and mixes "stop now" with
+own conversation builder. The env is built by ``gizmo_gym.env_config.make_env`` from the nested ``env:``
+options. A policy fine-tuned on it writes valid actions and mixes "stop now" with
 "edit, then stop", so GRPO has something to rank: on the easy task variant (initial pose already in the
 success band) stopping at once keeps the reward and edits usually lose it. It teaches syntax, not placement.
 """
@@ -12,9 +13,28 @@ success band) stopping at once keeps the reward and edits usually lose it. It te
 from __future__ import annotations
 
 import random
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from gizmo_gym.actions import Stop, UpdatePose, format_action
+from gizmo_gym.env_config import EnvConfig, make_env
+
+EPISODE_SEED_STRIDE = 100_003
+"""Episode ``i`` of warm-up seed ``s`` resets the env with seed ``s * EPISODE_SEED_STRIDE + i``."""
+
+
+@dataclass(frozen=True)
+class WarmupEnvConfig(EnvConfig):
+    """The recording env: :class:`gizmo_gym.env_config.EnvConfig` (every option is documented there) with the
+    tiny demo's defaults below."""
+
+    initializer: str | None = "sam3d"
+    """Initial-pose distribution."""
+    max_turns: int = 3
+    """Turn budget; an episode makes 0 .. ``max_turns - 1`` random edits (uniform), then ``stop``."""
+    image_size: int = 112
+    """Image side."""
+    ortho: bool = False
+    """Orthographic views (off keeps the tiny demo's context short)."""
 
 
 @dataclass
@@ -23,24 +43,21 @@ class ScriptedWarmup:
 
     episodes: int = 64
     """Episodes to record."""
-    max_edits: int = 2
-    """Each episode makes 0..max_edits random edits before ``stop`` (uniform)."""
+    env: WarmupEnvConfig = field(default_factory=WarmupEnvConfig)
+    """The env's options (``task_config``, ``initializer``, ``max_turns``, ``image_size``, ``ortho``, ...)."""
     max_rotate_deg: float = 8.0
     """Bound of the random rotation deltas."""
     max_translate: float = 0.1
     """Bound of the random translation deltas (fraction of the size)."""
-    task_config: str | None = None
-    """Task-generation YAML for the env (``None``: the env's default)."""
-    initializer: str | None = "sam3d"
-    """Initial-pose distribution."""
-    image_size: int = 112
-    """Image side."""
-    ortho: bool = False
-    """Orthographic views (off keeps the tiny demo's context short)."""
     seed: int = 0
     """Seed of tasks and edits."""
     system_prompt: str | None = None
     """Conversation system prompt (``None``: the env's ``SYSTEM_PROMPT``); must match the GRPO config's."""
+
+    @property
+    def max_edits(self) -> int:
+        """Most random edits in one episode (``env.max_turns - 1``; the last turn is ``stop``)."""
+        return self.env.max_turns - 1
 
 
 def _random_edit(rng: random.Random, cfg: ScriptedWarmup) -> str:
@@ -55,21 +72,15 @@ def _random_edit(rng: random.Random, cfg: ScriptedWarmup) -> str:
 
 def scripted_warmup_dataset(cfg: ScriptedWarmup):
     """Record ``cfg.episodes`` scripted episodes as a ``datasets.Dataset`` (``messages``, ``images``, metadata)."""
-    import gymnasium as gym
     from datasets import Dataset
 
-    import gizmo_gym  # noqa: F401
     from gizmo_gym.conversation import build_conversation
 
-    kwargs = dict(initializer=cfg.initializer, max_turns=cfg.max_edits + 1, image_size=cfg.image_size,
-                  ortho=cfg.ortho)
-    if cfg.task_config:
-        kwargs["task_config"] = cfg.task_config
-    env = gym.make("GizmoPlacement-v0", **kwargs)
+    env = make_env(cfg.env)
     rng = random.Random(cfg.seed)
     rows = []
     for ep in range(cfg.episodes):
-        obs, _ = env.reset(seed=cfg.seed * 100_003 + ep)
+        obs, _ = env.reset(seed=cfg.seed * EPISODE_SEED_STRIDE + ep)
         n_edits = rng.randint(0, cfg.max_edits)
         actions = [_random_edit(rng, cfg) for _ in range(n_edits)] + [format_action(Stop())]
         observations, reward = [obs], 0.0

@@ -6,7 +6,7 @@
 #       -m trainers.grpo --config configs/grpo/qwen2_5_vl_3b.yaml
 model: runs/sft_qwen2_5_vl_3b/final   # or a hub id, e.g. Qwen/Qwen2.5-VL-3B-Instruct
 output_dir: runs/grpo_qwen2_5_vl_3b
-env:
+env:                          # the env's options (gizmo_gym.env_config.EnvConfig; docs/env.md)
   initializer: boxer          # train on the initializer used at inference (paper Table 3)
   max_turns: 12
   num_views: 4

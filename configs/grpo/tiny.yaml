@@ -4,7 +4,7 @@
 model: runs/sft_tiny_warmup/final
 init_sft_config: configs/sft/tiny_warmup.yaml
 output_dir: runs/grpo_tiny
-env:
+env:                       # the env's options (gizmo_gym.env_config.EnvConfig; docs/env.md)
   initializer: sam3d
   task_config: configs/grpo/tasks_easy.yaml
   max_turns: 3
@@ -13,7 +13,7 @@ env:
   image_size: 112
   invalid_action: terminate
   exclude_symmetric: true
-  system_prompt: "Align the asset. Reply with one action tag: update_pose, switch_obs, permute_axis or stop."
+system_prompt: "Align the asset. Reply with one action tag: update_pose, switch_obs, permute_axis or stop."
 iterations: 4
 eval_tasks: 3              # held-out tasks x K rollouts, measured before and after training
 prompts_per_iteration: 2

@@ -6,11 +6,12 @@ dataset: runs/warmup_easy
 output_dir: runs/sft_tiny_warmup
 scripted_warmup:
   episodes: 64
-  max_edits: 2
-  task_config: configs/grpo/tasks_easy.yaml
-  initializer: sam3d
-  image_size: 112
-  ortho: false
+  env:                     # the recording env (gizmo_gym.env_config.EnvConfig; docs/env.md)
+    task_config: configs/grpo/tasks_easy.yaml
+    initializer: sam3d
+    max_turns: 3           # 0-2 random edits, then stop
+    image_size: 112
+    ortho: false
   seed: 0
   system_prompt: "Align the asset. Reply with one action tag: update_pose, switch_obs, permute_axis or stop."
 learning_rate: 1.0e-3

@@ -6,9 +6,12 @@ from pathlib import Path
 import pytest
 import torch
 
+from trainers.chat import END_OF_TURN
+from trainers.common import apply_overrides
 from trainers.config import ConfigError, load_config
-from trainers.grpo import HELD_OUT_SEED_BASE, EnvSettings, GRPORunConfig, build_trainer
+from trainers.grpo import HELD_OUT_SEED_BASE, GRPORunConfig, RolloutEnvConfig, build_trainer, task_seed_dataset
 from trainers.recipe import dapo_loss, tis_weights
+from trainers.rollouts import dataset_task_seeds, held_out_seeds, refill_seed
 
 REPO = Path(__file__).resolve().parents[2]
 EASY = str(REPO / "configs" / "grpo" / "tasks_easy.yaml")
@@ -30,12 +33,55 @@ def test_configs_carry_the_paper_values():
                       per_device_train_batch_size=16)
 
 
+def test_env_options_come_from_env_config_with_the_rl_defaults(tmp_path):
+    tiny = load_config(REPO / "configs" / "grpo" / "tiny.yaml", GRPORunConfig)
+    assert tiny.system_prompt.startswith("Align the asset.") and tiny.env.max_turns == 3
+    assert (tiny.env.initializer, tiny.env.task_config, tiny.env.image_size) == \
+        ("sam3d", "configs/grpo/tasks_easy.yaml", 112)
+    # an env mapping that leaves them out keeps the RL defaults; the other options are EnvConfig's
+    part = tmp_path / "part.yaml"
+    part.write_text("model: m\noutput_dir: o\nenv:\n  max_turns: 5\n")
+    env = load_config(part, GRPORunConfig).env
+    assert (env.initializer, env.exclude_symmetric, env.max_turns, env.image_size, env.ortho, env.num_views) == \
+        ("random", True, 5, 448, True, 1)
+    assert GRPORunConfig(model="m", output_dir="o").env == env.replace(max_turns=12)
+    part.write_text("model: m\noutput_dir: o\nenv:\n  system_prompt: hi\n")  # a conversation option, not the env's
+    with pytest.raises(ConfigError, match="env.system_prompt"):
+        load_config(part, GRPORunConfig)
+
+
+def test_set_overrides_are_typed_and_checked():
+    cfg = GRPORunConfig(model="m", output_dir="o", system_prompt="p")
+    out = apply_overrides(cfg, ["learning_rate=3e-4", "iterations=7", "env={max_turns: 4, image_size: 64}",
+                                "system_prompt=null"])
+    assert (out.learning_rate, out.iterations, out.system_prompt) == (3e-4, 7, None)
+    assert (out.env.max_turns, out.env.image_size, out.env.exclude_symmetric) == (4, 64, True)
+    assert cfg.learning_rate == 1e-6 and cfg.system_prompt == "p"  # the input config is left as it was
+    with pytest.raises(ConfigError, match="learning_rat"):
+        apply_overrides(cfg, ["learning_rat=0.1"])
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        apply_overrides(cfg, ["iterations"])
+    with pytest.raises(ConfigError, match="iterations"):
+        apply_overrides(cfg, ["iterations=many"])
+
+
+def test_the_three_task_seed_streams():
+    assert task_seed_dataset(3, 1)["task_seed"] == [15838, 15839, 15840]  # 7919 * (1 + 1) + i
+    assert [refill_seed(0, 1), refill_seed(2, 5)] == [1_000_004, 3_000_014]  # 1_000_003 * (s + 1) + j
+    assert held_out_seeds(2) == [HELD_OUT_SEED_BASE, HELD_OUT_SEED_BASE + 1] == [555_000, 555_001]
+    # the documented bounds keep them apart: dataset below the held-out seeds, refills above both
+    for seed, n_tasks in ((0, 547_081), (68, 8_589)):
+        dataset = dataset_task_seeds(seed, n_tasks)
+        assert max(dataset) < HELD_OUT_SEED_BASE and max(held_out_seeds(445_003)) < refill_seed(seed, 1)
+    assert max(dataset_task_seeds(68, 8_590)) == HELD_OUT_SEED_BASE  # one more task would meet it
+
+
 def _small_cfg(tiny_vlm_dir, tmp_path, **kw):
     base = dict(model=str(tiny_vlm_dir), output_dir=str(tmp_path / "grpo"), iterations=1, prompts_per_iteration=1,
                 num_generations=2, per_device_train_batch_size=2, max_new_tokens_per_turn=4,
                 max_completion_length=1024, max_sampling_rounds=1, learning_rate=1e-4, resume=False,
-                env=EnvSettings(initializer="sam3d", max_turns=2, image_size=56, ortho=False,
-                                invalid_action="reject", task_config=EASY))
+                env=RolloutEnvConfig(initializer="sam3d", max_turns=2, image_size=56, ortho=False,
+                                     invalid_action="reject", task_config=EASY))
     base.update(kw)
     return GRPORunConfig(**base)
 
@@ -74,6 +120,15 @@ def test_rollouts_are_trained_on_exactly_what_was_sampled(tiny_vlm_dir, tmp_path
     trainer.model.train()
     rows = [dict(trainer.train_dataset[0]) for _ in range(2)]
     out = trainer._generate_and_score_completions(rows)
+    # the default env factory is make_env(cfg.env): gymnasium.make's wrappers around the configured env
+    env, wrappers = trainer.collector.envs(1)[0], []
+    while hasattr(env, "env"):
+        wrappers.append(type(env).__name__)
+        env = env.env
+    assert wrappers == ["OrderEnforcing", "PassiveEnvChecker"]
+    core = trainer.collector.envs(1)[0].unwrapped
+    assert (core.max_turns, core.image_size, core.ortho_axes, core.invalid_action, core.initializer,
+            core.exclude_symmetric) == (2, 56, (), "reject", "sam3d", True)
     tok = trainer.processing_class.tokenizer
     image_token = trainer.model.config.image_token_id
     # every image placeholder has its image: 56 px -> 4 tokens each, and the prompt + completion hold them all
@@ -84,6 +139,7 @@ def test_rollouts_are_trained_on_exactly_what_was_sampled(tiny_vlm_dir, tmp_path
         real = out["completion_mask"][i].bool()
         env_part = tok.decode(out["completion_ids"][i][real & (out["tool_mask"][i] == 0)].tolist())
         assert "Turn 2 of 2" in env_part and "rejected" in env_part  # the env's next prompt, masked from the loss
+        assert env_part.startswith(END_OF_TURN + "\n<|im_start|>user\n")  # the capped turn is closed first
         assert int(out["tool_mask"][i][real].sum()) == 8  # two capped turns of 4 sampled tokens
     # the trainer's forward reproduces the sampler's log-probs on the action tokens (TIS weights ~ 1)
     mask = (out["completion_mask"] * out["tool_mask"]).bool()
@@ -101,12 +157,13 @@ def test_tiny_grpo_run_moves_every_parameter_and_raises_reward(tmp_path):
     task variant: rejections are logged, every trainable parameter moves, the reward of the sampled rollouts
     rises on fixed held-out tasks. Sizes are cut from configs/grpo/tiny.yaml for the slow-test budget (56 px)."""
     from trainers import sft
-    from trainers.warmup import ScriptedWarmup
+    from trainers.warmup import ScriptedWarmup, WarmupEnvConfig
 
     prompt = "Align the asset. Reply with one action tag: update_pose, switch_obs, permute_axis or stop."
     sft_cfg = sft.SFTRunConfig(
         model=f"tiny:{tmp_path / 'tiny'}", dataset=str(tmp_path / "warmup"), output_dir=str(tmp_path / "sft"),
-        scripted_warmup=ScriptedWarmup(episodes=32, task_config=EASY, image_size=56, system_prompt=prompt),
+        scripted_warmup=ScriptedWarmup(episodes=32, env=WarmupEnvConfig(task_config=EASY, image_size=56),
+                                       system_prompt=prompt),
         learning_rate=1e-3, warmup_steps=5, max_steps=40, per_device_train_batch_size=8, save_steps=1000,
         logging_steps=10, resume=False)
     sft.train(sft_cfg)
@@ -114,8 +171,8 @@ def test_tiny_grpo_run_moves_every_parameter_and_raises_reward(tmp_path):
         model=str(tmp_path / "sft" / "final"), output_dir=str(tmp_path / "grpo"), iterations=4,
         prompts_per_iteration=2, num_generations=8, per_device_train_batch_size=8, max_new_tokens_per_turn=40,
         max_completion_length=1024, max_sampling_rounds=2, learning_rate=1e-4, save_steps=1000, resume=False,
-        env=EnvSettings(initializer="sam3d", task_config=EASY, max_turns=3, image_size=56, ortho=False,
-                        system_prompt=prompt))
+        env=RolloutEnvConfig(initializer="sam3d", task_config=EASY, max_turns=3, image_size=56, ortho=False),
+        system_prompt=prompt)
     trainer = build_trainer(cfg)
     held_out = [HELD_OUT_SEED_BASE + i for i in range(3)]  # fixed tasks, never trained on, K = 8 rollouts each
     reward_before = sum(trainer.sample_rewards(held_out)) / (3 * cfg.num_generations)

@@ -6,7 +6,6 @@ The policy is the tiny random-init VLM generating real tokens; only the env is s
 which rollouts outgrow the token budget) are known while the advantage, batching and loss code is the real one.
 """
 
-import copy
 import json
 import sys
 from pathlib import Path
@@ -20,6 +19,7 @@ from scripted_env import ScriptedEnvFactory  # noqa: E402
 from trainers import grpo  # noqa: E402
 from trainers.grpo import HELD_OUT_SEED_BASE, GRPORunConfig, build_trainer, task_seed_dataset  # noqa: E402
 from trainers.recipe import dapo_loss, tis_weights  # noqa: E402
+from trainers.rollouts import refill_seed  # noqa: E402
 
 BUDGET = 200  # max_completion_length: a normal 2-turn rollout uses ~50 tokens, the scripted long prompt ~600
 
@@ -72,8 +72,13 @@ def test_mixed_group_advantages_are_centred_unscaled_and_reach_every_action_toke
     rewards = {s0: [0.0, 0.5, 1.125], s1: [0.625, 0.75, 0.75]}
     turns = {s0: [2, 1, 2], s1: [1, 2, 2]}  # unequal lengths: padding and env turns in some rows only
     envs = ScriptedEnvFactory(lambda seed, k, _: (turns[seed][k], rewards[seed][k], None), k=3)
-    trainer = _trainer(_cfg(tiny_vlm_dir, tmp_path / "out", num_generations=3, per_device_train_batch_size=6), envs)
+    trainer = _trainer(_cfg(tiny_vlm_dir, tmp_path / "out", num_generations=3, per_device_train_batch_size=6,
+                            system_prompt="Place the asset."), envs)
     batch = _batch(trainer, [s0, s1])
+    tok = trainer.processing_class.tokenizer
+    opening = "<|im_start|>system\nPlace the asset.<|im_end|>\n<|im_start|>user\nTurn 1 of "
+    for ids, real in zip(batch["prompt_ids"], batch["prompt_mask"] == 1):  # each prompt opens with the configured one
+        assert tok.decode(ids[real].tolist()).startswith(opening)
 
     # r_i - mean(group): not divided by the group std (0.56 and 0.07 here), not centred on the batch mean
     expected = torch.tensor([0.0, 0.5, 1.125, 0.625, 0.75, 0.75]) - torch.tensor([13 / 24] * 3 + [17 / 24] * 3)
@@ -81,7 +86,6 @@ def test_mixed_group_advantages_are_centred_unscaled_and_reach_every_action_toke
     assert trainer._metrics["train"]["dynamic_sampling/unfilled_groups"] == [0.0]
 
     # the env's next prompt (tool_mask 0) sits in exactly the 2-turn rollouts, and no env text is in the actions
-    tok = trainer.processing_class.tokenizer
     for i, n in enumerate(turns[s0] + turns[s1]):
         ids, real, tool = batch["completion_ids"][i], batch["completion_mask"][i] == 1, batch["tool_mask"][i]
         env_text = tok.decode(ids[real & (tool == 0)].tolist())
@@ -141,8 +145,7 @@ def test_incomplete_rollouts_reject_their_group_and_refills_use_fresh_seeds(tiny
     plans = {s1: [(1, 0.0, None), (1, 1.0, None)]}
     envs = ScriptedEnvFactory(lambda seed, k, _: plans.get(seed, [(1, 0.0, None)] * 2)[k], k=2)
     trainer = _trainer(cfg, envs)
-    probe = copy.copy(trainer)  # the refill seed stream, read on a copy so the trainer's own counter is untouched
-    f1, f2 = probe._next_fresh_seed(), probe._next_fresh_seed()
+    f1, f2 = refill_seed(cfg.seed, 1), refill_seed(cfg.seed, 2)  # the first two seeds of the refill stream
     cut = [(1, 0.5, None), (2, 1.125, 1)]  # the second rollout outgrows the budget after its first action
     plans.update({s0: cut, f1: cut, f2: [(2, 0.625, None), (1, 1.125, None)]})
 
@@ -161,7 +164,7 @@ def test_incomplete_rollouts_reject_their_group_and_refills_use_fresh_seeds(tiny
     assert torch.allclose(batch["advantages"], torch.tensor([-0.5, 0.5, -0.25, 0.25]))
 
     # the cut rollout itself: not completed, reward 0, stopped inside the budget after one action
-    r0, r1 = trainer._rollout_groups([s0])
+    r0, r1 = trainer.collector.rollout_groups([s0])
     assert (r0.completed, r0.reward, r0.turns) == (True, 0.5, 1)
     assert (r1.completed, r1.reward, r1.turns) == (False, 0.0, 1)
     assert len(r1.ids) - r1.prompt_len <= BUDGET

@@ -81,9 +81,6 @@ def test_checkpoint_resume_and_logged_metrics(tiny_vlm_dir, tmp_path):
     assert len(second["loss_curve"]) == 4 and second["loss_curve"][:2] == pytest.approx(first["loss_curve"])
 
 
-@pytest.mark.xfail(strict=True, reason="trainers/sft.py: Trainer's resume loads the checkpoint with a raw "
-                   "load_state_dict whose keys (visual.*, model.layers.*) do not match Qwen2.5-VL's, so only "
-                   "lm_head is restored (transformers#43701); trainers/grpo.py overrides _load_from_checkpoint")
 def test_resume_restores_the_checkpoint_weights(tiny_vlm_dir, tmp_path):
     from trainers.models import load_model
 
@@ -167,8 +164,8 @@ def test_sft_trains_on_expert_generated_conversations(tiny_vlm_dir, tmp_path):
     from expert.generate import DataConfig, generate
     from gizmo_gym.env_config import EnvConfig
 
-    cfg = DataConfig(env=EnvConfig(image_size=56, max_turns=4, ortho=False), num=4, seed=0, inject=True, inject_prob=0.6,
-                     shard_size=4, image_format="jpeg", workers=1)
+    cfg = DataConfig(env=EnvConfig(image_size=56, max_turns=4, ortho=False), num=4, seed=0, inject=True,
+                     inject_prob=0.6, shard_size=4, image_format="jpeg", workers=1)
     generate(cfg, tmp_path / "expert", progress=False)
     from trainers.sft import load_dataset_dir
 

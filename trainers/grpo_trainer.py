@@ -1,0 +1,390 @@
+"""The GRPO run config and the trainer it drives: :class:`GRPORunConfig` and :class:`GizmoGRPOTrainer`.
+
+``GizmoGRPOTrainer`` subclasses TRL's ``GRPOTrainer`` only where the recipe (paper Sec. 2.3.5) needs it:
+
+- ``_generate_and_score_completions``: one collected batch = multi-turn env rollouts with dynamic sampling
+  (:class:`trainers.rollouts.RolloutCollector`), group advantages without std normalisation
+  (:func:`trainers.recipe.group_advantages`; 0 for filler groups), the batch tensors TRL's loss takes, and
+  the per-iteration log;
+- ``_compute_loss``: TIS for plain ``generate`` (``min(π_trainer/π_sampler, C)`` per token,
+  :func:`trainers.recipe.tis_weights`) on top of TRL's ``dapo`` loss;
+- ``_load_from_checkpoint``: full fine-tuning resumes with every weight (:class:`trainers.common.FullWeightsResume`).
+
+The loss itself is TRL's (``loss_type="dapo"``, ``epsilon`` / ``epsilon_high`` clip-higher, ``delta`` dual
+clip, ``beta=0``), configured by :func:`grpo_args`. Used by the driver :mod:`trainers.grpo`.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field
+
+import torch
+from trl import GRPOConfig, GRPOTrainer
+from trl.models import unwrap_model_for_generation
+from trl.trainer.utils import pad
+
+from gizmo_gym.env_config import EnvConfig
+from trainers.common import FullWeightsResume, LoraSettings, has_accelerator
+from trainers.config import ConfigError
+from trainers.generation import Generation, generate_turns, image_inputs
+from trainers.recipe import group_advantages, tis_weights
+from trainers.rollouts import Rollout, RolloutCollector, SampledGroups
+
+__all__ = ["GRPORunConfig", "GizmoGRPOTrainer", "RolloutEnvConfig", "env_final_reward", "grpo_args"]
+
+
+@dataclass(frozen=True)
+class RolloutEnvConfig(EnvConfig):
+    """The rollout env: :class:`gizmo_gym.env_config.EnvConfig` (every option is documented there) with the
+    paper's RL defaults below."""
+
+    initializer: str | None = "random"
+    """Initial-pose distribution; train with the one used at inference (paper Table 3)."""
+    exclude_symmetric: bool = True
+    """Skip symmetric objects (the paper's RL setting)."""
+
+
+@dataclass
+class GRPORunConfig:
+    """Everything ``python -m trainers.grpo`` needs. Field docs double as the YAML reference."""
+
+    model: str
+    """Hub id, local checkpoint (usually the SFT ``final/``), or ``tiny:DIR``."""
+    output_dir: str
+    """Checkpoints, ``metrics.json`` (per-iteration log) and ``final/``."""
+    env: RolloutEnvConfig = field(default_factory=RolloutEnvConfig)
+    """Rollout environment (``gymnasium.make`` options through ``gizmo_gym.env_config.make_env``)."""
+    system_prompt: str | None = None
+    """System prompt of the rollout conversations (``None``: ``gizmo_gym.conversation.SYSTEM_PROMPT``; the
+    tiny CPU demo uses a one-line prompt to keep its context short). Must match the SFT data's."""
+    lora: LoraSettings = field(default_factory=LoraSettings)
+    """LoRA or full fine-tuning."""
+    iterations: int = 100
+    """Collected batches to train on."""
+    prompts_per_iteration: int = 40
+    """Groups (tasks) per collected batch (paper: >= 40)."""
+    num_generations: int = 8
+    """K rollouts per task (paper: 8, so >= 320 trajectories per iteration)."""
+    temperature: float = 0.7
+    """Sampling temperature of the rollouts."""
+    top_p: float = 1.0
+    """Nucleus sampling threshold (1.0 = off, which keeps the TIS ratio exact)."""
+    max_new_tokens_per_turn: int = 160
+    """Per-turn token cap (an action is well under 160 tokens)."""
+    max_completion_length: int = 16384
+    """Token budget of a whole rollout after the first prompt (all turns, env tokens included); a rollout
+    that would exceed it did not complete."""
+    max_sampling_rounds: int = 8
+    """Dynamic sampling gives up refilling after this many rounds per iteration."""
+    num_iterations: int = 2
+    """Epochs over each collected batch (paper: 2)."""
+    optimizer_steps_per_epoch: int = 1
+    """Optimizer steps per epoch over the batch (mini-batches)."""
+    per_device_train_batch_size: int = 8
+    """Rollouts per forward/backward micro-batch."""
+    learning_rate: float = 1e-6
+    """Learning rate (constant after warm-up by default)."""
+    lr_scheduler_type: str = "constant"
+    """transformers scheduler name."""
+    warmup_steps: int = 0
+    """Warm-up optimizer steps."""
+    max_grad_norm: float = 1.0
+    """Gradient clipping."""
+    epsilon: float = 0.2
+    """Lower clip range ε_low."""
+    epsilon_high: float = 0.28
+    """Upper clip range ε_high (clip-higher)."""
+    delta: float | None = 3.0
+    """Dual-clip cap on the ratio (``None``: off)."""
+    tis: bool = True
+    """Truncated importance sampling for the sampler/trainer mismatch."""
+    tis_clip: float = 2.0
+    """TIS truncation C."""
+    use_vllm: bool = False
+    """Generate with vLLM (GPU); TIS then uses vLLM's log-probs through TRL's options."""
+    vllm_mode: str = "colocate"
+    """``colocate`` (vLLM in the training processes) or ``server`` (``trl vllm-serve``)."""
+    vllm_gpu_memory_utilization: float = 0.35
+    """Share of GPU memory for vLLM in colocate mode."""
+    dtype: str = "float32"
+    """Weights dtype at load."""
+    bf16: bool = False
+    """bf16 mixed precision (GPU only)."""
+    gradient_checkpointing: bool = False
+    """Recompute activations (GPU memory saver; off on CPU)."""
+    attn_implementation: str | None = None
+    """Attention kernel (``sdpa``, ``flash_attention_2``...)."""
+    deepspeed: str | None = None
+    """DeepSpeed JSON config path."""
+    logging_steps: int = 1
+    """Log every this many optimizer steps."""
+    save_steps: int = 50
+    """Checkpoint every this many optimizer steps."""
+    save_total_limit: int | None = 2
+    """Checkpoints kept."""
+    resume: bool = True
+    """Resume from the newest checkpoint in ``output_dir``."""
+    report_to: str = "none"
+    """``none``, ``tensorboard``, ``wandb``, ``trackio``."""
+    seed: int = 0
+    """Seed of task draws (the seed streams of :mod:`trainers.rollouts`), sampling and initialisation."""
+    eval_tasks: int = 0
+    """Held-out tasks (fixed seeds, never trained on) rolled out K times with the policy before and after
+    training; their mean reward goes to ``metrics.json`` as a controlled learning measurement."""
+    torch_threads: int | None = None
+    """CPU threads for torch (``None``: torch's default; 1 on a shared CPU machine, see ``SFTRunConfig``)."""
+    init_sft_config: str | None = None
+    """When ``model`` is a local path that does not exist yet, first run ``trainers.sft`` with this YAML (whose
+    ``output_dir``/final must be ``model``); lets the CPU demo run from a fresh clone."""
+
+    def __post_init__(self):
+        if self.num_generations < 2:
+            raise ConfigError("num_generations must be >= 2 (a group needs a ranking)")
+        batch = self.prompts_per_iteration * self.num_generations
+        if batch % self.per_device_train_batch_size:
+            raise ConfigError(f"prompts_per_iteration * num_generations = {batch} must be a multiple of "
+                              f"per_device_train_batch_size = {self.per_device_train_batch_size}")
+        micro = batch // self.per_device_train_batch_size
+        if micro % self.optimizer_steps_per_epoch:
+            raise ConfigError(f"{micro} micro-batches per epoch do not split into {self.optimizer_steps_per_epoch} "
+                              f"optimizer steps")
+
+    @property
+    def steps_per_generation(self) -> int:
+        """Micro-batches in one epoch over a collected batch."""
+        return self.prompts_per_iteration * self.num_generations // self.per_device_train_batch_size
+
+    @property
+    def max_steps(self) -> int:
+        """Optimizer steps of the whole run."""
+        return self.iterations * self.num_iterations * self.optimizer_steps_per_epoch
+
+
+def grpo_args(cfg: GRPORunConfig) -> GRPOConfig:
+    """TRL's ``GRPOConfig`` for a run: the recipe's fixed choices plus the config's values."""
+    return GRPOConfig(
+        output_dir=cfg.output_dir,
+        per_device_train_batch_size=cfg.per_device_train_batch_size,
+        steps_per_generation=cfg.steps_per_generation,
+        gradient_accumulation_steps=cfg.steps_per_generation // cfg.optimizer_steps_per_epoch,
+        num_generations=cfg.num_generations,
+        num_iterations=cfg.num_iterations,
+        max_steps=cfg.max_steps,
+        learning_rate=cfg.learning_rate,
+        lr_scheduler_type=cfg.lr_scheduler_type,
+        warmup_steps=cfg.warmup_steps,
+        max_grad_norm=cfg.max_grad_norm,
+        temperature=cfg.temperature,
+        top_p=cfg.top_p,
+        max_completion_length=cfg.max_completion_length,
+        loss_type="dapo",
+        epsilon=cfg.epsilon,
+        epsilon_high=cfg.epsilon_high,
+        delta=cfg.delta,
+        scale_rewards="none",
+        beta=0.0,
+        use_vllm=cfg.use_vllm,
+        vllm_mode=cfg.vllm_mode,
+        vllm_gpu_memory_utilization=cfg.vllm_gpu_memory_utilization,
+        vllm_importance_sampling_correction=cfg.tis and cfg.use_vllm,
+        vllm_importance_sampling_mode="token_truncate",
+        vllm_importance_sampling_clip_max=cfg.tis_clip,
+        generation_kwargs={"max_tokens": cfg.max_new_tokens_per_turn} if cfg.use_vllm else None,
+        bf16=cfg.bf16,
+        gradient_checkpointing=cfg.gradient_checkpointing,
+        deepspeed=cfg.deepspeed,
+        logging_steps=cfg.logging_steps,
+        save_steps=cfg.save_steps,
+        save_total_limit=cfg.save_total_limit,
+        report_to=cfg.report_to,
+        seed=cfg.seed,
+        shuffle_dataset=False,
+        use_cpu=not has_accelerator(),
+        pad_to_multiple_of=None,
+    )
+
+
+def env_final_reward(completions, env_reward, **kwargs) -> list[float]:
+    """The reward function handed to ``GRPOTrainer``: each rollout's final-step env reward (Eq. 7)."""
+    return [float(r) for r in env_reward]
+
+
+class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
+    """``GRPOTrainer`` with multi-turn env rollouts, dynamic sampling and TIS for plain ``generate``.
+
+    Args:
+        env_factory: zero-argument callable returning a ``GizmoPlacement-v0`` env.
+        run: the :class:`GRPORunConfig` (rollout and recipe settings).
+        **kwargs: passed to ``GRPOTrainer``.
+    """
+
+    def __init__(self, *args, env_factory, run: GRPORunConfig, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.run = run
+        self.collector = RolloutCollector(
+            env_factory, self.processing_class, self._generate_turn, group_size=self.num_generations,
+            max_new_tokens_per_turn=run.max_new_tokens_per_turn, max_completion_length=run.max_completion_length,
+            system_prompt=run.system_prompt, seed=run.seed)
+        self._tis_local = run.tis and not self.use_vllm
+        self._gen_image_cache: dict = {}  # pixel rows per image object, shared by generation and the forward
+        self.iteration_log: list[dict] = []
+
+    # ------------------------------------------------------------------------------------------- sampling
+    def _generate_turn(self, rollouts: list[Rollout]) -> list[Generation]:
+        """One new turn for each rollout, with the sampler's log-probs (vLLM, or ``generate`` on the model)."""
+        cap = self.run.max_new_tokens_per_turn
+        if self.use_vllm:
+            if self.state.global_step != self._last_loaded_step:
+                self.vllm_generation.sync_weights()
+                self._last_loaded_step = self.state.global_step
+            _, ids, logps, _, _ = self.vllm_generation.generate(
+                prompts=[r.ids for r in rollouts], images=[r.images or None for r in rollouts], num_generations=1)
+            tok = self.processing_class.tokenizer
+            out = []
+            for seq, lp in zip(ids, logps):
+                seq = list(seq)[:cap]
+                lp = [x[0] for x in lp][: len(seq)]
+                out.append(Generation(seq, lp, tok.decode(seq, skip_special_tokens=True),
+                                      bool(seq) and seq[-1] in self.eos_token_ids))
+            return out
+        config = copy.deepcopy(self.generation_config)
+        config.max_new_tokens = cap
+        with unwrap_model_for_generation(self.model_wrapped, self.accelerator,
+                                         gather_deepspeed3_params=self.args.ds3_gather_for_generation,
+                                         generation_kwargs=self.generation_kwargs) as model:
+            model.eval()
+            gens = generate_turns(model, self.processing_class, [r.ids for r in rollouts],
+                                  [r.images for r in rollouts], cap, generation_config=config,
+                                  image_cache=self._gen_image_cache)
+            model.train()
+        return gens
+
+    def sample_rewards(self, seeds: list[int]) -> list[float]:
+        """Roll out K episodes of each task seed with the current policy (no training) and return their final
+        rewards, grouped by seed: a fixed-task measurement of the policy for monitoring and tests."""
+        self._gen_image_cache = {}
+        return [r.reward for r in self.collector.rollout_groups(list(seeds))]
+
+    # ------------------------------------------------------------------------------------------- batch
+    def _generate_and_score_completions(self, inputs):
+        mode = "train" if self.model.training else "eval"  # read before the rollouts switch the model's mode
+        K = self.num_generations
+        if len(inputs) % K:
+            raise ConfigError(f"a generation batch of {len(inputs)} rows does not split into groups of {K}")
+        seeds = [int(inputs[g * K]["task_seed"]) for g in range(len(inputs) // K)]
+        t0 = time.perf_counter()
+        self._gen_image_cache = {}
+        sampled = self.collector.sample_groups(seeds, self.run.max_sampling_rounds)
+        t_rollout = time.perf_counter() - t0
+        batch = self._batch_tensors(sampled)
+        t1 = time.perf_counter()
+        old_logps = self._old_logps(batch)
+        t_old = time.perf_counter() - t1
+        if old_logps is not None:
+            batch["old_per_token_logps"] = old_logps
+        self._log_iteration(mode, sampled, batch, t_rollout, t_old)
+        return batch
+
+    def _batch_tensors(self, sampled: SampledGroups) -> dict:
+        """The groups as the batch TRL's loss takes: left-padded prompts, right-padded completions (env tokens
+        have ``tool_mask`` 0), sampler log-probs, image tensors and advantages (0 for filler groups)."""
+        device = self.accelerator.device
+        flat = [r for g in sampled.groups for r in g]
+        rewards = torch.tensor(env_final_reward(None, [r.reward for r in flat]), dtype=torch.float32)
+        advantages = group_advantages(rewards, self.num_generations)
+        if sampled.unfilled:  # filler groups carry no signal by construction
+            advantages[len(flat) - sampled.unfilled * self.num_generations:] = 0.0
+
+        def padded(rows, value, side):
+            return pad(rows, padding_value=value, padding_side=side).to(device)
+
+        pad_id = self.processing_class.tokenizer.pad_token_id
+        completion_ids = padded([torch.tensor(r.ids[r.prompt_len:]) for r in flat], pad_id, "right")
+        prompt_ids = padded([torch.tensor(r.ids[:r.prompt_len]) for r in flat], pad_id, "left")
+        pixel_values, image_grid_thw = image_inputs(self.processing_class, [im for r in flat for im in r.images],
+                                                    self._gen_image_cache)
+        tool_mask = padded([torch.tensor(r.mask, dtype=torch.long) for r in flat], 0, "right")
+        completion_mask = padded([torch.ones(len(r.ids) - r.prompt_len, dtype=torch.long) for r in flat], 0, "right")
+        return {
+            "prompt_ids": prompt_ids,
+            "prompt_mask": padded([torch.ones(r.prompt_len, dtype=torch.long) for r in flat], 0, "left"),
+            "completion_ids": completion_ids,
+            "completion_mask": completion_mask,
+            "tool_mask": tool_mask,
+            "advantages": advantages.to(device),
+            "num_items_in_batch": (completion_mask * tool_mask).sum(),
+            "sampling_per_token_logps": padded([torch.tensor(r.logps, dtype=torch.float32) for r in flat], 0.0,
+                                               "right"),
+            "pixel_values": pixel_values.to(device),
+            "image_grid_thw": image_grid_thw.to(device),
+            "num_images": [len(r.images) for r in flat],
+            "mm_token_type_ids": (torch.cat([prompt_ids, completion_ids], dim=1)
+                                  == self.model.config.image_token_id).long(),
+        }
+
+    def _old_logps(self, batch: dict):
+        """Log-probs of the collecting policy, recomputed by the trainer's forward, when TIS or TRL's several
+        optimizer steps per batch need them (else ``None``: TRL then uses the detached current ones)."""
+        several_steps = self.args.gradient_accumulation_steps % (self.args.steps_per_generation * self.num_iterations)
+        if not (self._tis_local or several_steps != 0):
+            return None
+        with torch.no_grad():
+            logps, _, _ = self._get_per_token_logps_and_entropies(
+                self.model, torch.cat([batch["prompt_ids"], batch["completion_ids"]], dim=1),
+                torch.cat([batch["prompt_mask"], batch["completion_mask"]], dim=1), batch["completion_ids"].size(1),
+                batch_size=self.args.per_device_train_batch_size, num_images=batch["num_images"],
+                pixel_values=batch["pixel_values"], image_grid_thw=batch["image_grid_thw"],
+                mm_token_type_ids=batch["mm_token_type_ids"])
+        return logps
+
+    def _log_iteration(self, mode: str, sampled: SampledGroups, batch: dict, t_rollout: float, t_old: float):
+        """TRL metrics (``dynamic_sampling/*``, ``rollout/*``, ``tis/*``, ``time/*``) and one ``iteration_log`` row."""
+        flat = [r for g in sampled.groups for r in g]
+        rewards = torch.tensor([r.reward for r in flat], dtype=torch.float32)
+        loss_mask = batch["completion_mask"] * batch["tool_mask"]
+        n = len(flat)
+        m = self._metrics[mode]
+        m["reward"].append(rewards.mean().item())
+        m["reward_std"].append(rewards.std().item())
+        m["dynamic_sampling/groups_sampled"].append(float(sampled.sampled))
+        m["dynamic_sampling/rejected_same_level"].append(float(sampled.rejected["same_level"]))
+        m["dynamic_sampling/rejected_incomplete"].append(float(sampled.rejected["incomplete"]))
+        m["dynamic_sampling/rounds"].append(float(sampled.rounds))
+        m["dynamic_sampling/unfilled_groups"].append(float(sampled.unfilled))
+        m["rollout/reward_all_sampled"].append(sum(sampled.all_rewards) / max(len(sampled.all_rewards), 1))
+        m["rollout/turns_mean"].append(sum(r.turns for r in flat) / n)
+        m["rollout/valid_rate"].append(sum(r.valid for r in flat) / n)
+        m["rollout/stop_rate"].append(sum(r.stopped for r in flat) / n)
+        m["rollout/action_tokens"].append(loss_mask.sum().item() / n)
+        m["rollout/images_per_rollout"].append(sum(batch["num_images"]) / n)
+        m["time/rollout_s"].append(t_rollout)
+        m["time/old_logps_s"].append(t_old)
+        if self._tis_local:
+            old, sampler = batch["old_per_token_logps"], batch["sampling_per_token_logps"]
+            w = tis_weights(old, sampler, loss_mask.to(old.dtype), self.run.tis_clip)
+            sel = loss_mask.bool()
+            m["tis/weight_mean"].append(w[sel].mean().item() if sel.any() else 1.0)
+            m["tis/truncated_frac"].append((w[sel] >= self.run.tis_clip).float().mean().item() if sel.any() else 0.0)
+            m["tis/abs_logp_diff_mean"].append((old - sampler)[sel].abs().mean().item() if sel.any() else 0.0)
+        self.iteration_log.append({
+            "global_step": self.state.global_step,
+            "reward_mean": rewards.mean().item(),
+            "reward_all_sampled": m["rollout/reward_all_sampled"][-1],
+            "groups_sampled": sampled.sampled, "rejected": dict(sampled.rejected), "unfilled_groups": sampled.unfilled,
+            "rounds": sampled.rounds, "turns_mean": m["rollout/turns_mean"][-1],
+            "valid_rate": m["rollout/valid_rate"][-1], "rollout_s": t_rollout, "old_logps_s": t_old,
+        })
+
+    # ------------------------------------------------------------------------------------------- loss
+    def _compute_loss(self, model, inputs):
+        # TIS with plain generate: a detached non-negative per-token weight multiplies each token's clipped
+        # term, which is the same as multiplying its advantage (TRL takes (B, T) advantages).
+        if self._tis_local and "old_per_token_logps" in inputs:
+            mask = inputs["completion_mask"] * inputs["tool_mask"]
+            w = tis_weights(inputs["old_per_token_logps"], inputs["sampling_per_token_logps"],
+                            mask.to(inputs["old_per_token_logps"].dtype), self.run.tis_clip)
+            adv = inputs["advantages"]
+            inputs = {**inputs, "advantages": (adv[:, None] if adv.dim() == 1 else adv) * w}
+        return super()._compute_loss(model, inputs)
