@@ -20,13 +20,13 @@ from gizmo_gym.errors import ConfigError
 __all__ = ["ConfigError", "from_dict", "load_config", "to_dict"]
 
 
-def _coerce(name: str, tp, value):
+def _coerce(name: str, tp, value, base=None):
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{name}: expected a mapping, got {type(value).__name__}")
-        return from_dict(tp, value, prefix=f"{name}.")
+        return from_dict(tp, value, prefix=f"{name}.", base=base if isinstance(base, tp) else None)
     if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
         if value is None and type(None) in args:
             return None
@@ -67,17 +67,31 @@ def _coerce(name: str, tp, value):
     raise ConfigError(f"{name}: expected {getattr(tp, '__name__', tp)}, got {value!r}")
 
 
-def from_dict(cls, data: dict, prefix: str = ""):
-    """Build dataclass ``cls`` from a mapping, checking keys and types (see module docstring)."""
+def _field_default(f: dataclasses.Field):
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None if f.default is dataclasses.MISSING else f.default
+
+
+def from_dict(cls, data: dict, prefix: str = "", base=None):
+    """Build dataclass ``cls`` from a mapping, checking keys and types (see module docstring).
+
+    A nested mapping fills in the field's own default: with ``env: EnvConfig(image_size=64)`` as a field's
+    default, ``env: {ortho: false}`` in YAML keeps ``image_size: 64`` (it does not fall back to the class's
+    defaults). ``base``: the instance whose values the keys of ``data`` replace (``None``: the class defaults).
+    """
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(f"unknown config key(s) {', '.join(prefix + k for k in unknown)}; "
                           f"known: {', '.join(sorted(fields))}")
-    kwargs = {k: _coerce(prefix + k, hints[k], v) for k, v in data.items()}
+    kwargs = {}
+    for k, v in data.items():
+        inner = getattr(base, k) if base is not None else _field_default(fields[k]) if isinstance(v, dict) else None
+        kwargs[k] = _coerce(prefix + k, hints[k], v, base=inner)
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except TypeError as e:  # a required field is missing
         raise ConfigError(f"{prefix or cls.__name__}: {e}") from e
 

@@ -161,8 +161,8 @@ class MetricsConfig:
 
 
 def default_env_config() -> EnvConfig:
-    """The placement env when a config has no ``env:`` section: the env's defaults but 64-pixel images and no
-    orthographic views (the driver's policies, expert and noop, do not look at the images)."""
+    """The placement env unless the config's ``env:`` section says otherwise (a partial section changes only
+    the keys it names): the env's defaults but 64-pixel images and no orthographic views (the driver's policies, expert and noop, do not look at the images)."""
     return EnvConfig(image_size=64, ortho=False)
 
 

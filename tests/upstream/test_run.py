@@ -185,7 +185,8 @@ def test_config_rejects_unknown_keys_and_bad_values(tmp_path):
 def test_env_section_is_the_env_config_and_max_frames_is_the_bridges():
     assert RunConfig().env == EnvConfig(image_size=64, ortho=False)  # no env section: the driver's default
     cfg = from_dict(RunConfig, {"env": {"max_turns": 5, "invalid_action": "reject"}, "bridge": {"max_frames": 3}})
-    assert cfg.env == EnvConfig(max_turns=5, invalid_action="reject") and cfg.bridge.max_frames == 3
+    assert cfg.env == EnvConfig(image_size=64, ortho=False, max_turns=5, invalid_action="reject")  # partial: keeps the rest
+    assert cfg.bridge.max_frames == 3
     with pytest.raises(RunConfigError, match="env.num_views: expected an integer from 1 to 4, got 5"):
         from_dict(RunConfig, {"env": {"num_views": 5}})
     with pytest.raises(RunConfigError, match=r"unknown config key\(s\) env.max_frames"):
