@@ -14,7 +14,7 @@ Means over scenes are reported with the per-scene rows in the JSON. Usage (from 
 ``python benchmarks/upstream_synthetic.py ...``)::
 
     python -m benchmarks.upstream_synthetic --config configs/upstream/synthetic.yaml --thresholds 0.5,0.6,0.7 \\
-        --out docs/upstream_synthetic.json
+        --out benchmarks/results/upstream_synthetic.json
 """
 
 from __future__ import annotations
