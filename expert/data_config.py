@@ -13,10 +13,23 @@ from gizmo_gym.env_config import EnvConfig
 from gizmo_gym.errors import ConfigError
 from gizmo_gym.sharding import SEED_STRIDE
 
-__all__ = ["DataConfig", "HISTORY_MODES", "IMAGE_FORMATS", "conversation_seed"]
+__all__ = ["DataConfig", "HISTORY_MODES", "IMAGE_FORMATS", "SEED_MAX", "conversation_seed"]
 
 HISTORY_MODES = ("full", "none")
 IMAGE_FORMATS = ("png", "jpeg")
+SEED_MAX = 2**31 - 2
+"""Largest master seed: conversation seeds are taken mod ``2**31 - 1``, so a larger one would repeat a smaller one's set."""
+
+
+def _show(value) -> str:
+    return repr(list(value)) if isinstance(value, (list, tuple)) else repr(value)
+
+
+def _int(name: str, value, lo: int, hi: int | None = None, what: str | None = None) -> None:
+    """Raise ``ConfigError`` unless ``value`` is an integer (not a bool) in ``[lo, hi]``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo or (hi is not None and value > hi):
+        what = what or (f"an integer from {lo} to {hi}" if hi is not None else f"an integer >= {lo}")
+        raise ConfigError(f"{name}: expected {what}, got {value!r}")
 
 
 @dataclass
@@ -29,17 +42,19 @@ class DataConfig:
             conversation; both None = the embedded default), ``max_turns``, ``num_views``, ``aux_views``,
             ``ortho``, ``image_size``, ... ``env.initializer`` must stay null (``initializers`` picks it per
             conversation) and ``env.exclude_symmetric`` false (conversation ``i`` always gets task ``i``).
-        initializers: initial-pose distributions, cycled over conversations.
-        num: number of conversations (``--num`` overrides).
-        seed: master seed; conversation ``i`` uses seed ``seed * SEED_STRIDE + i`` (``conversation_seed``).
+        initializers: initial-pose distributions (a non-empty list of ``random``, ``boxer``, ``any6d``,
+            ``sam3d``), cycled over conversations.
+        num: number of conversations, >= 0 (``--num`` overrides).
+        seed: master seed, 0 to ``SEED_MAX``; conversation ``i`` uses seed ``seed * SEED_STRIDE + i``
+            (``conversation_seed``).
         inject: enable DART error injection.
-        inject_prob, inject_max: injection probability per eligible turn and cap per trajectory.
+        inject_prob, inject_max: injection probability per eligible turn (0 to 1) and cap per trajectory (>= 0).
         history: ``"full"`` (one multi-turn conversation per trajectory) or ``"none"`` (each turn its own
             example: current observation only, target = the full remaining correction or ``stop``).
-        max_image_turns: keep images of only the last N turns in each conversation (None = all).
-        shard_size: conversations per Parquet shard.
+        max_image_turns: keep images of only the last N turns in each conversation (N >= 1; None = all).
+        shard_size: conversations per Parquet shard (>= 1).
         image_format: ``"png"`` (lossless, compress level 1) or ``"jpeg"`` (quality 95, ~10x faster).
-        workers: worker processes (``--workers`` overrides).
+        workers: worker processes, >= 1 (``--workers`` overrides).
     """
 
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -72,7 +87,8 @@ class DataConfig:
             raise ConfigError(f"{path}: {e}") from None
 
     def validate(self) -> "DataConfig":
-        """Check every field (the env's through ``EnvConfig.validate``); return ``self``.
+        """Check every field (the env's through ``EnvConfig.validate``; ``env.tasks`` and ``env.task_config``
+        must exist); return ``self``.
 
         Raises:
             ConfigError: naming the field and what is allowed.
@@ -87,17 +103,29 @@ class DataConfig:
                               f"conversation), got {self.env.initializer!r}")
         if self.env.exclude_symmetric:
             raise ConfigError("env.exclude_symmetric: must be false for expert data (conversation i always gets task i)")
-        bad = [i for i in self.initializers if i not in INITIALIZERS]
-        if not self.initializers or bad:
-            raise ConfigError(f"initializers: expected a non-empty list of {list(INITIALIZERS)}, got {list(self.initializers)}")
+        inits = self.initializers
+        if not isinstance(inits, (list, tuple)) or not inits or any(i not in INITIALIZERS for i in inits):
+            raise ConfigError(f"initializers: expected a non-empty list of {list(INITIALIZERS)}, got {_show(inits)}")
+        _int("num", self.num, 0)
+        _int("seed", self.seed, 0, SEED_MAX)
+        if not isinstance(self.inject, bool):
+            raise ConfigError(f"inject: expected true or false, got {self.inject!r}")
+        p = self.inject_prob
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 <= p <= 1.0:  # NaN fails the range
+            raise ConfigError(f"inject_prob: expected a number from 0 to 1, got {p!r}")
+        _int("inject_max", self.inject_max, 0)
         if self.history not in HISTORY_MODES:
             raise ConfigError(f"history: expected one of {list(HISTORY_MODES)}, got {self.history!r}")
+        if self.max_image_turns is not None:
+            _int("max_image_turns", self.max_image_turns, 1, what="an integer >= 1 or null")
+        _int("shard_size", self.shard_size, 1)
         if self.image_format not in IMAGE_FORMATS:
             raise ConfigError(f"image_format: expected one of {list(IMAGE_FORMATS)}, got {self.image_format!r}")
-        if self.shard_size < 1:
-            raise ConfigError(f"shard_size: expected an integer >= 1, got {self.shard_size!r}")
-        if self.num < 0:
-            raise ConfigError(f"num: expected an integer >= 0, got {self.num!r}")
+        _int("workers", self.workers, 1)
+        for name in ("tasks", "task_config"):
+            path = getattr(self.env, name)
+            if path is not None and not os.path.exists(path):
+                raise ConfigError(f"env.{name}: no such file or directory: {path}")
         return self
 
 

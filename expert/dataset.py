@@ -12,14 +12,28 @@ from pathlib import Path
 __all__ = ["load_conversations", "write_preview"]
 
 
-def load_conversations(out: str | os.PathLike):
-    """The generated set as one ``datasets.Dataset`` (shards concatenated in order)."""
+def load_conversations(out: str | os.PathLike, checksum: bool = False):
+    """The generated set as one ``datasets.Dataset`` (shards concatenated in order).
+
+    Each shard is checked first (``expert.manifest.verify_shard``): its Parquet footer, and its size and row
+    count against ``OUT/manifest.json``'s record where there is one; ``checksum=True`` also compares its SHA-256.
+
+    Raises:
+        FileNotFoundError: no shard under ``OUT/data``.
+        DatasetError: a shard that fails its check (the message names the file).
+    """
     import datasets as D
 
-    files = sorted(str(p) for p in (Path(out) / "data").glob("shard-*.parquet"))
+    from expert.manifest import read_manifest, verify_shard
+
+    out = Path(out)
+    files = sorted((out / "data").glob("shard-*.parquet"))
     if not files:
         raise FileNotFoundError(f"no shards under {out}/data")
-    return D.load_dataset("parquet", data_files=files, split="train")
+    records = (read_manifest(out) or {}).get("shards", {})
+    for f in files:
+        verify_shard(f, records.get(f.name), checksum=checksum)
+    return D.load_dataset("parquet", data_files=[str(f) for f in files], split="train")
 
 
 def write_preview(ds, path: str | os.PathLike, n: int = 3) -> Path:

@@ -71,18 +71,20 @@ def test_replay_reproduces_stored_metrics_exactly(generated):
     env.close()
 
 
-def test_resume_after_a_kill_leaves_no_half_written_shard(generated, tmp_path):
+def test_resume_removes_an_older_generators_temp_file_from_data(generated, tmp_path):
     cfg, out, ds = generated
     import shutil
+
+    import datasets as D
 
     shutil.copytree(out, tmp_path / "o")
     data = tmp_path / "o" / "data"
     (data / "shard-00001.parquet").unlink()
-    (data / "shard-00001.parquet.tmp").write_bytes(b"half a shard")  # what a kill mid-write leaves
+    (data / "shard-00001.parquet.tmp").write_bytes(b"")  # what a kill mid-write left before OUT/.tmp existed
     man = generate(cfg, tmp_path / "o", progress=False)
     assert man["shards_written_now"] == 1 and man["conversations_now"] == 2
     assert not list(data.glob("*.tmp"))
-    again = load_conversations(tmp_path / "o")
+    again = D.load_dataset("parquet", data_dir=str(data), split="train")
     assert again["metrics"] == ds["metrics"] and again["actions"] == ds["actions"]
 
 
@@ -172,6 +174,14 @@ def test_data_configs_nest_the_env_options():
     ("history: some\n", r"history: expected one of \['full', 'none'\], got 'some'"),
     ("image_format: webp\n", r"image_format: expected one of"),
     ("shard_size: 0\n", r"shard_size: expected an integer >= 1, got 0"),
+    ("inject_prob: .nan\n", r"inject_prob: expected a number from 0 to 1, got nan"),
+    ("inject_prob: 5\n", r"inject_prob: expected a number from 0 to 1, got 5.0"),
+    ("inject_max: -3\n", r"inject_max: expected an integer >= 0, got -3"),
+    ("max_image_turns: 0\n", r"max_image_turns: expected an integer >= 1 or null, got 0"),
+    ("workers: 0\n", r"workers: expected an integer >= 1, got 0"),
+    ("num: -2\n", r"num: expected an integer >= 0, got -2"),
+    ("seed: -1\n", r"seed: expected an integer from 0 to 2147483646, got -1"),
+    ("env:\n  tasks: /nonexistent/tasks\n", r"env\.tasks: no such file or directory: /nonexistent/tasks"),
 ])
 def test_bad_config_rejected_naming_the_file_and_the_field(tmp_path, text, match):
     p = tmp_path / "c.yaml"
@@ -194,6 +204,36 @@ def test_cli_writes_its_shard_and_reports_bad_values_as_usage_errors(generated, 
             main(["--config", str(conf), "--out", str(tmp_path / "bad")] + args)
         assert exit_.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize("text, extra, message", [
+    ("inject_prob: .nan\n", [], "{p}: inject_prob: expected a number from 0 to 1, got nan"),
+    ("initializers: []\n", [], "{p}: initializers: expected a non-empty list of ['random', 'boxer', 'any6d', 'sam3d'], got []"),
+    ("max_image_turns: 0\n", [], "{p}: max_image_turns: expected an integer >= 1 or null, got 0"),
+    ("env:\n  task_config: {d}/missing.yaml\n", [], "{p}: env.task_config: no such file or directory: {d}/missing.yaml"),
+    ("env:\n  task_config: {d}/tasks.yaml\n", [], "env.task_config: config: {d}/tasks.yaml: unknown config key(s) bogus"),
+    ("num: [\n", [], "{p}: not valid YAML"),
+    ("num: 1\n", ["--workers", "0"], "argument --workers: expected an integer >= 1, got 0"),
+])
+def test_cli_config_errors_are_one_line_without_a_traceback(tmp_path, capsys, text, extra, message):
+    p = tmp_path / "c.yaml"
+    p.write_text(text.format(d=tmp_path))
+    (tmp_path / "tasks.yaml").write_text("bogus: 1\n")
+    with pytest.raises(SystemExit) as exit_:
+        main(["--config", str(p), "--out", str(tmp_path / "o"), "--no-progress", *extra])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and err.startswith("python -m expert.generate: error: ")
+    assert message.format(p=p, d=tmp_path) in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("field, value", [("initializers", ()), ("inject_prob", float("nan")), ("inject_max", -3),
+                                          ("workers", 0), ("inject_prob", True)])
+def test_generate_rejects_a_bad_config_before_writing(tmp_path, field, value):
+    cfg = tiny_cfg(**{field: value})
+    with pytest.raises(ConfigError, match=f"^{field}: expected"):
+        generate(cfg, tmp_path / "o", progress=False)
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.slow
