@@ -120,7 +120,7 @@ def load_dataset_dir(path: str | Path):
     if not path.exists():
         raise ConfigError(f"dataset {path} does not exist (write one with `python -m expert.generate --out {path}`)")
     if any((path / "data").glob("shard-*.parquet")):
-        from expert.generate import load_conversations
+        from expert.dataset import load_conversations
 
         ds = load_conversations(path)
     else:
