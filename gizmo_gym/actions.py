@@ -36,6 +36,7 @@ __all__ = [
     "ACTION_NAMES",
     "SWITCH_OBS_MODES",
     "MAX_ACTION_CHARS",
+    "MAX_QUOTE_CHARS",
     "parse_action",
     "format_action",
     "action_to_dict",
@@ -47,6 +48,9 @@ ACTION_NAMES = ("update_pose", "permute_axis", "switch_obs", "stop")
 SWITCH_OBS_MODES = ("permute_axis",)
 #: Longer texts are rejected before any parsing (a runaway generation is not an action).
 MAX_ACTION_CHARS = 2048
+#: Model text quoted in a rejection message (a key, a tag name, a value) is cut to this many characters,
+#: so a long bogus key cannot crowd the instructions out of the next prompt.
+MAX_QUOTE_CHARS = 40
 
 _ROT_KEYS = ("z", "x", "y")  # the order of the ZXY Euler angles, as written by format_action
 _VEC_KEYS = ("x", "y", "z")
@@ -95,6 +99,17 @@ _ANY_TAG = re.compile(r"</?\s*[A-Za-z_][A-Za-z0-9_]*\s*>")
 _EXAMPLE = "e.g. <update_pose>{\"rotate\":{\"z\":5.0}}</update_pose> or <stop>{}</stop>"
 
 
+def _quote(value) -> str:
+    """``value`` as printable ASCII (``ascii()``: quoted, non-ASCII escaped), cut to ``MAX_QUOTE_CHARS``."""
+    s = ascii(value)
+    return s if len(s) <= MAX_QUOTE_CHARS else s[: MAX_QUOTE_CHARS - 3] + "..."
+
+
+def _cut(name: str) -> str:
+    """A tag name (ASCII by the tag pattern) cut to ``MAX_QUOTE_CHARS``."""
+    return name if len(name) <= MAX_QUOTE_CHARS else name[: MAX_QUOTE_CHARS - 3] + "..."
+
+
 def parse_action(text: str) -> Action:
     """Parse one action text. Raises ``ActionError`` (message = the reason) for anything invalid.
 
@@ -120,7 +135,7 @@ def parse_action(text: str) -> Action:
         raise ActionError(f"no action tag found: write exactly one tag, {_EXAMPLE}")
     name = m.group(1)
     if name not in ACTION_NAMES:
-        raise ActionError(f"unknown action <{name}>; use one of {', '.join(ACTION_NAMES)}")
+        raise ActionError(f"unknown action <{_cut(name)}>; use one of {', '.join(ACTION_NAMES)}")
     close = re.compile(r"<\s*/\s*" + name + r"\s*>")
     c = close.search(s, m.end())
     if c is None:
@@ -133,12 +148,12 @@ def parse_action(text: str) -> Action:
     if name == "switch_obs":
         mode = body.strip()
         if mode not in SWITCH_OBS_MODES:
-            raise ActionError(f"switch_obs body must be one of {list(SWITCH_OBS_MODES)}, got {mode[:40]!r}")
+            raise ActionError(f"switch_obs body must be one of {list(SWITCH_OBS_MODES)}, got {_quote(mode)}")
         return SwitchObs(mode=mode)
     payload = _json_object(name, body)
     if name == "stop":
         if payload:
-            raise ActionError(f"stop takes an empty object {{}}, got keys {sorted(payload)}")
+            raise ActionError(f"stop takes an empty object {{}}, got keys {_quote(sorted(payload))}")
         return Stop()
     if name == "permute_axis":
         return _permute_axis(payload)
@@ -156,7 +171,7 @@ def _json_object(name: str, body: str) -> dict:
         keys = [k for k, _ in pairs]
         dup = {k for k in keys if keys.count(k) > 1}
         if dup:
-            raise ActionError(f"duplicate key {sorted(dup)[0]!r} in <{name}>")
+            raise ActionError(f"duplicate key {_quote(sorted(dup)[0])} in <{name}>")
         return dict(pairs)
 
     try:
@@ -188,7 +203,7 @@ def _field(field: str, raw, keys: tuple[str, ...]) -> dict:
         raise ActionError(f"{field} must be a JSON object like {{\"{keys[0]}\": 0.1}}")
     extra = set(raw) - set(keys) - ({"order"} if field == "rotate" else set())
     if extra:
-        raise ActionError(f"unknown key {sorted(extra)[0]!r} in {field}; allowed: {', '.join(keys)}")
+        raise ActionError(f"unknown key {_quote(sorted(extra)[0])} in {field}; allowed: {', '.join(keys)}")
     if field == "rotate" and "order" in raw and raw["order"] != "ZXY":
         raise ActionError(f"rotate.order must be \"ZXY\", got {json.dumps(raw['order'])[:20]}")
     out = {k: _number(field, k, raw[k]) for k in keys if k in raw}
@@ -200,7 +215,7 @@ def _field(field: str, raw, keys: tuple[str, ...]) -> dict:
 def _update_pose(payload: dict) -> UpdatePose:
     extra = set(payload) - {"rotate", "translate", "scale"}
     if extra:
-        raise ActionError(f"unknown key {sorted(extra)[0]!r} in update_pose; allowed: rotate, translate, scale")
+        raise ActionError(f"unknown key {_quote(sorted(extra)[0])} in update_pose; allowed: rotate, translate, scale")
     if not payload:
         raise ActionError("update_pose needs at least one of rotate, translate, scale")
     fields = {
@@ -220,7 +235,7 @@ def _permute_axis(payload: dict) -> PermuteAxis:
     if set(payload) != {"x", "z"}:
         extra = set(payload) - {"x", "z"}
         if extra:
-            raise ActionError(f"unknown key {sorted(extra)[0]!r} in permute_axis; give exactly x and z")
+            raise ActionError(f"unknown key {_quote(sorted(extra)[0])} in permute_axis; give exactly x and z")
         raise ActionError("permute_axis needs both x and z, e.g. {\"x\":\"-y\",\"z\":\"x\"}")
     x, z = payload["x"], payload["z"]
     for k, v in (("x", x), ("z", z)):

@@ -52,7 +52,9 @@ def instruction_text(
     last_error: str | None = None,
     mode: str = "default",
 ) -> str:
-    """The user text of one turn. ``turn`` counts the turns already taken (0 on the first observation)."""
+    """The user text of one turn. ``turn`` counts the turns already taken (0 on the first observation);
+    ``box2d`` is the target's ``[x1, y1, x2, y2]`` in the pixels of the first input image as the policy sees
+    it (the env converts the capture's box to the resized, letterboxed image)."""
     lines = [f"Turn {turn + 1} of {max_turns} ({max_turns - turn} left)."]
     target = f"Target: {category}" + (f" - {referring_text}" if referring_text else "")
     if box2d is not None:

@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from gizmo_gym.actions import MAX_ACTION_CHARS, Action, ActionError, Stop, SwitchObs, action_to_dict, apply_action, parse_action
+from gizmo_gym.actions import MAX_ACTION_CHARS, Action, ActionError, Stop, SwitchObs, apply_action, format_action, parse_action
 from gizmo_gym.conversation import instruction_text
 from gizmo_gym.env_config import EnvConfig
 from gizmo_gym.errors import ConfigError, PoseError, TaskError
@@ -26,13 +26,15 @@ from gizmo_gym.pose import PoseState
 from gizmo_gym.rewards import giou_level, quantized_reward, rotation_level
 from gizmo_gym.scoring import TaskScorer
 
-__all__ = ["GizmoPlacementEnv", "TEXT_CHARSET", "MAX_PROMPT_CHARS"]
+__all__ = ["GizmoPlacementEnv", "TEXT_CHARSET", "MAX_PROMPT_CHARS", "RESET_OPTIONS"]
 
 #: Characters of the action and prompt spaces: printable ASCII (Gymnasium's default charset lacks
 #: ``<``, ``{`` and ``"``). Any Python string is accepted by ``step``; this only describes the space.
 TEXT_CHARSET = "".join(sorted(set(string.printable)))
 MAX_PROMPT_CHARS = 4096
 ORTHO_AXES = ("x", "y", "z")
+#: The keys ``reset(options=...)`` accepts.
+RESET_OPTIONS = ("task",)
 
 
 @dataclass
@@ -66,7 +68,9 @@ class GizmoPlacementEnv(gym.Env):
     Args:
         tasks: a task directory / task file path, a ``Task``, or a sequence of tasks. None = generate.
         task_config: a ``TaskGenConfig`` or the path of its YAML (used when ``tasks`` is None).
-        initializer: initial-pose distribution; None keeps each task's stored ``x0``.
+        initializer: initial-pose distribution of ``x0``: a task whose ``x0`` already comes from it keeps
+            it (stored and generated tasks reproduce exactly), any other gets one re-drawn from
+            ``np_random`` at reset; None keeps each task's stored ``x0``.
         max_turns: turn budget (the paper's 12); the episode is truncated after it.
         num_views: main views (1-4): capture RGB paired with an overlay render from the same camera.
         aux_views: auxiliary overlay views from further capture frames.
@@ -163,6 +167,7 @@ class GizmoPlacementEnv(gym.Env):
         self.task = None
         self._gen_index, self._gen_block = 0, 0
         self._renderer = None
+        self._box2d: list[int] | None = None  # the target's 2D box in the first input image as shown
         self._scorer: TaskScorer | None = None
         self._ep: _Episode | None = None
         self._last_obs: dict | None = None
@@ -191,20 +196,45 @@ class GizmoPlacementEnv(gym.Env):
         return None if self._task_source is None else len(self._task_source)
 
     # ------------------------------------------------------------------ task handling
-    def _draw_task(self, options: dict | None):
+    def _task_option(self, options) -> Any:
+        """The checked ``options["task"]`` of ``reset``: a ``Task``, an index of ``task_source``, a generator
+        seed, or None (draw one). Raises ``ConfigError`` naming the option and what is allowed."""
         from gizmo_gym import tasks as T
 
-        opt = (options or {}).get("task")
+        if options is None:
+            return None
+        if not isinstance(options, dict):
+            raise ConfigError(f"reset options: expected a dict such as {{'task': 0}} or None, got {type(options).__name__}")
+        unknown = sorted(str(k) for k in options if k not in RESET_OPTIONS)
+        if unknown:
+            raise ConfigError(f"reset options: unknown key(s) {unknown}; known: {list(RESET_OPTIONS)}")
+        opt = options.get("task")
+        if opt is None or isinstance(opt, T.Task):
+            return opt
+        is_int = isinstance(opt, (int, np.integer)) and not isinstance(opt, (bool, np.bool_))
+        if self._task_source is None:
+            if not (is_int and opt >= 0):
+                raise ConfigError(f"reset options.task: expected a Task or a generator seed (an integer >= 0), got {opt!r}")
+            return int(opt)
+        n = len(self._task_source)
+        if is_int and 0 <= opt < n:
+            return int(opt)
+        if isinstance(opt, str):
+            ids = self._task_source.ids if isinstance(self._task_source, T.TaskSet) else [t.task_id for t in self._task_source]
+            if opt in ids:
+                return ids.index(opt)
+        raise ConfigError(f"reset options.task: expected a Task, an index from 0 to {n - 1} or a task id of task_source, got {opt!r}")
+
+    def _draw_task(self, opt):
+        """The task of ``opt`` (a checked ``options["task"]``, see ``_task_option``) with its ``x0``."""
+        from gizmo_gym import tasks as T
+
         if isinstance(opt, T.Task):
             task = opt
         elif opt is not None and self._task_source is not None:
-            if isinstance(opt, (int, np.integer)):
-                task = self._task_source[int(opt)]
-            else:
-                ids = [t.task_id for t in self._task_source] if not isinstance(self._task_source, T.TaskSet) else self._task_source.ids
-                task = self._task_source[ids.index(str(opt))]
+            task = self._task_source[opt]
         elif opt is not None:
-            task = T.generate_task(self._task_config, int(opt))
+            task = T.generate_task(self._task_config, opt)
         elif self._task_source is not None:
             for _ in range(1000):
                 task = self._task_source[int(self.np_random.integers(len(self._task_source)))]
@@ -219,6 +249,8 @@ class GizmoPlacementEnv(gym.Env):
                     break
             else:
                 raise TaskError("exclude_symmetric=True but every generated task was symmetric")
+        # a task whose x0 already comes from the requested distribution keeps it (stored and generated tasks
+        # reproduce exactly); any other task gets its x0 re-drawn from np_random
         if self.initializer is not None and task.initializer != self.initializer:
             rng = np.random.default_rng(int(self.np_random.integers(2**63 - 1)))
             x0 = T.initial_pose_for_task(task, self.initializer, rng)
@@ -237,21 +269,36 @@ class GizmoPlacementEnv(gym.Env):
         return seed
 
     def _set_task(self, task) -> None:
-        from gizmo_gym.render import ObservationRenderer
-
         same_task = self.task is not None and self._renderer is not None and self.task.task_id == task.task_id
         same_target = same_task and self._scorer is not None and self._scorer.task.target is task.target
         self.task = task
-        if not same_task:
-            if self._renderer is not None:
-                self._renderer.release()
+        if not same_task and self._renderer is not None:
+            self._renderer.release()
+            self._renderer = None  # built by _observe
+        if not same_target:
+            self._scorer = TaskScorer(task, self.asset_points)
+        f0 = task.frames[0] if task.frames else None
+        self._box2d = None if f0 is None or f0.box2d is None else _box_in_input_image(f0, self.image_size)
+
+    def _ensure_renderer(self):
+        """The renderer of the current task, built on first use (after ``reset``, ``close`` or unpickling)."""
+        if self._renderer is None:
+            from gizmo_gym.render import ObservationRenderer
+
+            task = self.task
             frames = [(f.rgb, f.K, f.cam_to_world) for f in task.frames[: self.num_views + self.aux_views]]
             self._renderer = ObservationRenderer(
                 task.scene_points, task.scene_colors, task.asset_vertices, task.asset_faces, task.asset_colors,
                 frames, image_size=self.image_size,
             )
-        if not same_target:
-            self._scorer = TaskScorer(task, self.asset_points)
+        return self._renderer
+
+    def __getstate__(self) -> dict:
+        """Pickling and ``copy.deepcopy`` drop the renderer (GL state cannot be copied); the copy builds its
+        own on its next observation and continues the episode identically."""
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state
 
     # ------------------------------------------------------------------ metrics
     def evaluate(self, state: PoseState | None = None) -> dict:
@@ -264,23 +311,28 @@ class GizmoPlacementEnv(gym.Env):
         """Start an episode: draw a task, set the pose to its ``x0`` and render the first observation.
 
         Args:
-            seed: seeds ``np_random`` (the task draw and the initializer's ``x0``); the same seed gives the
-                same episode. A seeded reset also restarts the walk through generated scenes.
-            options: ``{"task": t}`` picks the task: a ``Task``; an index or task id of ``task_source``; or,
-                when tasks are generated, a generator seed. Without it a task is drawn from ``np_random``.
+            seed: seeds ``np_random``: the task draw and, for a task whose ``x0`` comes from another
+                distribution than ``initializer``, the re-drawn ``x0``; the same seed gives the same episode.
+                A seeded reset also restarts the walk through generated scenes.
+            options: None or a dict with the one key ``"task"`` (``RESET_OPTIONS``), which picks the task:
+                a ``Task``; with ``task_source``, an index from 0 to ``num_tasks - 1`` or a task id; when
+                tasks are generated, a generator seed (an integer >= 0: the task
+                ``generate_task(task_config, seed)``). Without it a task is drawn from ``np_random``.
 
         Returns:
             ``(observation, info)``: the observation dict (``images``, ``image_valid``, ``prompt``) and the
             info dict of ``step`` with ``turn == 0`` and ``action.name`` None.
 
         Raises:
+            ConfigError: ``options`` is not such a dict (an unknown key, or a ``task`` value that is none
+                of the above: a float, a bool, a negative or out-of-range index, an unknown id).
             TaskError: ``exclude_symmetric`` is set and 1000 draws in a row were symmetric.
-            IndexError, ValueError: ``options["task"]`` is not an index / task id of ``task_source``.
         """
+        option = self._task_option(options)  # checked first: a bad option changes nothing
         super().reset(seed=seed)
         if seed is not None:
             self._gen_index = 0  # a seeded reset starts a fresh scene block: same seed, same tasks
-        self._set_task(self._draw_task(options))
+        self._set_task(self._draw_task(option))
         self._ep = _Episode(state=self.task.initial)
         obs = self._observe()
         return obs, self._info(None, True, None)
@@ -300,7 +352,8 @@ class GizmoPlacementEnv(gym.Env):
             then the quantized reward of Eq. 7 (``gizmo_gym.rewards.quantized_reward``). ``terminated``: a
             ``stop`` or, under ``terminate``, an invalid action; ``truncated``: the turn budget is spent.
             ``info`` holds ``pose``, ``metrics``, ``levels``, ``action``, ``turn``, ``turns_left``, ``mode``,
-            ``task_id``, ``initializer`` and ``captions`` (docs/env.md).
+            ``task_id``, ``initializer`` and ``captions`` (docs/env.md), with the same keys and value types
+            at every step, so vector envs can batch the infos of envs that took different actions.
 
         Raises:
             RuntimeError: ``reset`` was not called, or the episode has already ended.
@@ -339,13 +392,13 @@ class GizmoPlacementEnv(gym.Env):
         return obs, float(reward), bool(terminated), bool(truncated), info
 
     def _info(self, parsed, valid: bool, reason: str | None) -> dict:
-        m = self.evaluate()
+        m = {k: float(v) for k, v in self.evaluate().items()}
         return {
             "pose": self._ep.state.to_dict(),
             "metrics": m,
             "levels": {"giou": int(giou_level(m["giou_3d"])), "rotation": int(rotation_level(m["rotation_error_deg"]))},
             "action": {"name": None if parsed is None else parsed.name, "valid": bool(valid), "reason": reason,
-                       "parsed": None if parsed is None or not valid else action_to_dict(parsed)},
+                       "parsed": format_action(parsed) if parsed is not None and valid else None},
             "turn": int(self._ep.turn),
             "turns_left": int(self.max_turns - self._ep.turn),
             "mode": self._ep.mode,
@@ -360,7 +413,7 @@ class GizmoPlacementEnv(gym.Env):
         main = list(range(min(self.num_views, n_frames)))
         aux = list(range(len(main), n_frames))
         t0 = time.perf_counter()
-        views = self._renderer.render_views(
+        views = self._ensure_renderer().render_views(
             ep.state, mode=ep.mode, main_frames=main, aux_frames=aux if ep.mode == "default" else [],
             ortho_axes=self.ortho_axes,
         )
@@ -372,10 +425,9 @@ class GizmoPlacementEnv(gym.Env):
             images[i] = img
             valid[i] = 1
         self._last_captions = [c for c, _ in views[: self.max_images]]
-        f0 = task.frames[0] if task.frames else None
         prompt = instruction_text(
             category=task.category, referring_text=task.referring_text,
-            box2d=None if f0 is None else f0.box2d, turn=ep.turn, max_turns=self.max_turns,
+            box2d=self._box2d, turn=ep.turn, max_turns=self.max_turns,
             captions=self._last_captions, last_error=ep.last_error, mode=ep.mode,
         )
         obs = {"images": images, "image_valid": valid, "prompt": _ascii(prompt)[:MAX_PROMPT_CHARS]}
@@ -410,6 +462,20 @@ class GizmoPlacementEnv(gym.Env):
     def state(self) -> PoseState:
         """The current pose (read-only; change it only through ``step``)."""
         return self._ep.state
+
+
+def _box_in_input_image(frame, size: int) -> list[int]:
+    """``frame.box2d`` (capture pixels, x2 and y2 exclusive) in the ``size x size`` input image the policy
+    sees: the capture resized and letterboxed by ``Camera.scaled_to``; the smallest integer box enclosing
+    the scaled one, inside the image."""
+    from gizmo_gym.render.camera import Camera
+
+    _, (x0, y0, nw, nh) = Camera(frame.K, frame.cam_to_world, frame.width, frame.height).scaled_to(size)
+    sx, sy = nw / frame.width, nh / frame.height
+    x1, y1, x2, y2 = (float(v) for v in frame.box2d)
+    lo = [np.floor(x0 + sx * x1 + 1e-9), np.floor(y0 + sy * y1 + 1e-9)]  # 1e-9: 19.999999 is pixel 20
+    hi = [np.ceil(x0 + sx * x2 - 1e-9), np.ceil(y0 + sy * y2 - 1e-9)]
+    return [int(min(max(v, 0), size)) for v in lo + hi]
 
 
 def _plain(value):

@@ -21,6 +21,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from gizmo_gym.errors import ConfigError
 
 __all__ = ["ENV_ID", "EnvConfig", "INVALID_POLICIES", "make_env"]
@@ -38,11 +40,12 @@ ASSET_POINTS_RANGE = (16, 1_000_000)
 
 
 def _int(name: str, value, lo: int, hi: int | None = None) -> int:
-    ok = isinstance(value, int) and not isinstance(value, bool) and value >= lo and (hi is None or value <= hi)
+    """``value`` as an ``int`` in ``[lo, hi]`` (a Python or NumPy integer, not a bool, not a float)."""
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool) and lo <= value and (hi is None or value <= hi)
     if not ok:
         allowed = f"an integer from {lo} to {hi}" if hi is not None else f"an integer >= {lo}"
         raise ConfigError(f"env.{name}: expected {allowed}, got {value!r}")
-    return value
+    return int(value)
 
 
 @dataclass(frozen=True)
@@ -57,8 +60,9 @@ class EnvConfig:
     task_config: str | None = None
     """YAML of a ``gizmo_gym.tasks.TaskGenConfig`` for generated tasks (``None``: the embedded default)."""
     initializer: str | None = None
-    """Initial-pose distribution: ``random``, ``boxer``, ``any6d``, ``sam3d`` (paper Table 3); ``None`` keeps
-    each task's stored ``x0`` (generated tasks then use the generator's own)."""
+    """Initial-pose distribution: ``random``, ``boxer``, ``any6d``, ``sam3d`` (paper Table 3). A task whose
+    ``x0`` already comes from it keeps that ``x0`` (generated tasks draw theirs from the task seed, with this
+    initializer); any other task gets ``x0`` re-drawn at reset. ``None`` keeps each task's stored ``x0``."""
     max_turns: int = 12
     """Turn budget per episode (the paper's 12); the episode is truncated after it."""
     num_views: int = 1
@@ -97,7 +101,7 @@ class EnvConfig:
         _int("image_size", self.image_size, *IMAGE_SIZE_RANGE)
         _int("asset_points", self.asset_points, *ASSET_POINTS_RANGE)
         for name in ("ortho", "exclude_symmetric"):
-            if not isinstance(getattr(self, name), bool):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ConfigError(f"env.{name}: expected true or false, got {getattr(self, name)!r}")
         if self.invalid_action not in INVALID_POLICIES:
             raise ConfigError(f"env.invalid_action: expected one of {list(INVALID_POLICIES)}, got {self.invalid_action!r}")

@@ -40,26 +40,36 @@ class Shard(NamedTuple):
         return unit % self.count == self.index
 
 
+def _parse(text) -> Shard:
+    """``"I/N"`` as a ``Shard`` (``None`` or ``""``: ``0/1``); raises ``ValueError`` saying what is allowed
+    (without a field name)."""
+    if text is None or str(text).strip() == "":
+        return Shard(0, 1)
+    try:
+        i, n = (int(x) for x in str(text).split("/"))
+    except ValueError:
+        raise ValueError(f"expected I/N (two integers, e.g. 0/4), got {text!r}") from None
+    if n < 1 or not 0 <= i < n:
+        raise ValueError(f"expected I/N with N >= 1 and 0 <= I < N, got {text!r}")
+    return Shard(i, n)
+
+
 def parse_shard(text: str | None, field: str = "shard") -> Shard:
     """Parse ``"I/N"`` (``None`` or ``""``: the whole job, ``0/1``).
 
     Raises:
         ConfigError: not two integers ``I/N`` with ``N >= 1`` and ``0 <= I < N`` (the message names ``field``).
     """
-    if text is None or str(text).strip() == "":
-        return Shard(0, 1)
     try:
-        i, n = (int(x) for x in str(text).split("/"))
-    except ValueError:
-        raise ConfigError(f"{field}: expected I/N (two integers, e.g. 0/4), got {text!r}") from None
-    if n < 1 or not 0 <= i < n:
-        raise ConfigError(f"{field}: expected I/N with N >= 1 and 0 <= I < N, got {text!r}")
-    return Shard(i, n)
+        return _parse(text)
+    except ValueError as e:
+        raise ConfigError(f"{field}: {e}") from None
 
 
 def shard_arg(text: str) -> Shard:
-    """``argparse`` type for ``--shard``: a bad value is a one-line usage error, not a traceback."""
+    """``argparse`` type for ``--shard``: a bad value is a one-line usage error, not a traceback
+    (argparse names the flag: ``argument --shard: expected I/N ...``)."""
     try:
-        return parse_shard(text, field="--shard")
-    except ConfigError as e:
+        return _parse(text)
+    except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None

@@ -90,6 +90,28 @@ def test_invalid_with_reason(text, reason):
     assert reason in str(err.value)
 
 
+@pytest.mark.parametrize("text, reason", [
+    ('<update_pose>{"%s":{"z":1}}</update_pose>' % ("k" * 2000),
+     "unknown key 'kkkkkkkkkkkkkkkkkkkkkkkkkkkkkkkkkkkk... in update_pose; allowed: rotate, translate, scale"),
+    ('<update_pose>{"scale":{"%s":1}}</update_pose>' % ("\u00e9" * 100),
+     "unknown key '\\xe9\\xe9\\xe9\\xe9\\xe9\\xe9\\xe9\\xe9\\xe9... in scale; allowed: x, y, z"),
+    ("<%s>{}</%s>" % ("t" * 900, "t" * 900),
+     "unknown action <" + "t" * 37 + "...>; use one of update_pose, permute_axis, switch_obs, stop"),
+    ('<stop>{"b":1,"a":2}</stop>', "stop takes an empty object {}, got keys ['a', 'b']"),  # short text stays whole
+    ('<stop>{"%s":1}</stop>' % ("q" * 500), "stop takes an empty object {}, got keys ['" + "q" * 35 + "..."),
+    ("<switch_obs>%s</switch_obs>" % ("o" * 500), "switch_obs body must be one of ['permute_axis'], got '" + "o" * 36 + "..."),
+    ('<permute_axis>{"x":"y","z":"x","%s":0}</permute_axis>' % ("w" * 99),
+     "unknown key '" + "w" * 36 + "... in permute_axis; give exactly x and z"),
+    ('<update_pose>{"%s":1,"%s":2}</update_pose>' % ("d" * 50, "d" * 50), "duplicate key '" + "d" * 36 + "... in <update_pose>"),
+])
+def test_quoted_model_text_is_cut_to_max_quote_chars(text, reason):
+    from gizmo_gym.actions import MAX_QUOTE_CHARS
+
+    with pytest.raises(ActionError) as e:
+        parse_action(text)
+    assert str(e.value) == reason and str(e.value).isascii() and MAX_QUOTE_CHARS == 40
+
+
 def test_non_string_rejected():
     for bad in (None, 3, b"<stop>{}</stop>", ["<stop>{}</stop>"]):
         with pytest.raises(ActionError):

@@ -67,6 +67,8 @@ def test_registered_and_default_make_works():
     (dict(image_size=16), r"env\.image_size: expected an integer from 32 to 2048, got 16"),
     (dict(max_turns=0), r"env\.max_turns: expected an integer >= 1, got 0"),
     (dict(asset_points=8), r"env\.asset_points: expected an integer from 16 to 1000000, got 8"),
+    (dict(asset_points=0), r"env\.asset_points: expected an integer from 16 to 1000000, got 0"),  # ZeroDivisionError once
+    (dict(image_size=np.float64(64)), r"env\.image_size: expected an integer from 32 to 2048, got 64\.0"),  # not truncated
     (dict(ortho="no"), r"env\.ortho: expected true or false, got 'no'"),
     (dict(invalid_action="ignore"), r"env\.invalid_action: expected one of \['terminate', 'reject'\], got 'ignore'"),
     (dict(initializer="sideways"), r"env\.initializer: expected one of .*'boxer'.* or null, got 'sideways'"),
@@ -87,6 +89,20 @@ def test_numpy_scalar_options_are_accepted(tasks):
     # no orthographic views: the capture and its overlay, in a space of max(2, 2 + 6) = 8 images
     assert type(env.image_size) is int and obs["images"].shape == (8, S, S, 3) and obs["image_valid"].sum() == 2
     env.close()
+
+
+def test_env_config_accepts_numpy_integers_and_bools(tasks):
+    from gizmo_gym import EnvConfig, make_env
+
+    cfg = EnvConfig(image_size=np.int64(64), max_turns=np.int32(3), ortho=np.bool_(False)).validate()
+    env = make_env(cfg, tasks=tasks)
+    obs, info = env.reset(seed=0)
+    assert obs["images"].shape == (8, 64, 64, 3) and obs["image_valid"].sum() == 2 and info["turns_left"] == 3
+    env.close()
+    with pytest.raises(ConfigError, match=r"env\.num_views: expected an integer from 1 to 4, got np\.int64\(5\)"):
+        EnvConfig(num_views=np.int64(5)).validate()
+    with pytest.raises(ConfigError, match=r"env\.max_turns: expected an integer >= 1, got np\.True_"):
+        EnvConfig(max_turns=np.bool_(True)).validate()
 
 
 def test_task_source_and_task_config_are_public_and_read_only(tasks):
@@ -135,11 +151,16 @@ def test_info_contract(tasks):
     assert set(info["levels"]) == {"giou", "rotation"} and all(type(v) is int for v in info["levels"].values())
     assert info["action"] == {"name": None, "valid": True, "reason": None, "parsed": None}
     assert np.asarray(info["pose"]["rotation"]).shape == (3, 3)
+    # a valid action: parsed is its canonical text (format_action: two decimals, rotate gets its order)
+    obs, r, term, trunc, info = env.step('  <update_pose>{"scale":{"y":0.054},"rotate":{"x":-2}}</update_pose>\n')
+    assert info["action"] == {"name": "update_pose", "valid": True, "reason": None,
+                              "parsed": '<update_pose>{"rotate":{"x":-2.00,"order":"ZXY"},"scale":{"y":0.05}}</update_pose>'}
     obs, r, term, trunc, info = env.step("not an action")
     assert type(info["action"]["valid"]) is bool and info["action"]["valid"] is False
     assert info["action"]["reason"].startswith("no action tag found") and info["action"]["name"] is None
     assert type(term) is bool and type(trunc) is bool and type(r) is float
-    assert term is True and trunc is False and r == 0.0 and info["turn"] == 1 and info["turns_left"] == 11
+    assert info["action"]["parsed"] is None
+    assert term is True and trunc is False and r == 0.0 and info["turn"] == 2 and info["turns_left"] == 10
     env.close()
 
 
