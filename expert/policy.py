@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gizmo_gym.actions import PermuteAxis, Stop, SwitchObs, UpdatePose, format_action
+from gizmo_gym.actions import PRECISION, PermuteAxis, Stop, SwitchObs, UpdatePose, format_action
 from gizmo_gym.metrics import box_symmetries, rotation_error_deg
 from gizmo_gym.pose import (
     AXIS_PERMUTATIONS,
@@ -35,8 +35,6 @@ from gizmo_gym.pose import (
 
 __all__ = ["ExpertConfig", "ExpertPolicy", "active_dimensions", "nearest_symmetric_target", "residuals", "PRECISION"]
 
-#: Half a unit of the last printed decimal: a residual below this formats as 0.00.
-PRECISION = 0.005
 
 
 @dataclass

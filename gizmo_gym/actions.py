@@ -37,6 +37,8 @@ __all__ = [
     "SWITCH_OBS_MODES",
     "MAX_ACTION_CHARS",
     "MAX_QUOTE_CHARS",
+    "DECIMALS",
+    "PRECISION",
     "parse_action",
     "format_action",
     "action_to_dict",
@@ -51,6 +53,10 @@ MAX_ACTION_CHARS = 2048
 #: Model text quoted in a rejection message (a key, a tag name, a value) is cut to this many characters,
 #: so a long bogus key cannot crowd the instructions out of the next prompt.
 MAX_QUOTE_CHARS = 40
+#: ``format_action`` writes numbers with this many decimals (the editor interface's precision) ...
+DECIMALS = 2
+#: ... so a delta below half a unit of the last decimal prints as 0.00: nothing a policy can send.
+PRECISION = 0.5 * 10.0**-DECIMALS
 
 _ROT_KEYS = ("z", "x", "y")  # the order of the ZXY Euler angles, as written by format_action
 _VEC_KEYS = ("x", "y", "z")
@@ -247,7 +253,7 @@ def _permute_axis(payload: dict) -> PermuteAxis:
 
 
 def _fmt(v: float) -> str:
-    return f"{round(float(v), 2) + 0.0:.2f}"  # + 0.0 turns -0.0 into 0.0
+    return f"{round(float(v), DECIMALS) + 0.0:.{DECIMALS}f}"  # + 0.0 turns -0.0 into 0.0
 
 
 def _fmt_field(d: Mapping[str, float], keys: tuple[str, ...], order: bool) -> str:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from gizmo_gym.actions import Stop, UpdatePose, format_action
+from gizmo_gym.actions import PRECISION, Stop, UpdatePose, format_action
 from gizmo_gym.errors import GizmoError
 from gizmo_gym.pose import (
     AXIS_PERMUTATIONS,
@@ -36,8 +36,6 @@ from trainers.policies import Policy, PolicyError, PolicyInput
 
 __all__ = ["ICPConfig", "Registration", "ICPPolicy", "register_asset", "relabelled_starts", "update_towards"]
 
-#: A delta below half the last printed decimal formats as 0.00: nothing to send.
-_PRECISION = 0.005
 
 
 @dataclass
@@ -274,7 +272,7 @@ def update_towards(state: PoseState, goal: PoseState) -> UpdatePose | None:
               "scale": (SCALE_DELTA_MIN, SCALE_DELTA_MAX)}
     fields = {}
     for name, d in (("rotate", rot), ("translate", trans), ("scale", scale)):
-        kept = {k: _clip(v, *bounds[name]) for k, v in d.items() if abs(v) >= _PRECISION}
+        kept = {k: _clip(v, *bounds[name]) for k, v in d.items() if abs(v) >= PRECISION}
         if kept:
             fields[name] = kept
     return UpdatePose(**fields) if fields else None
