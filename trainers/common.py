@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from gizmo_gym.config import ConfigError, from_dict, to_dict
+from gizmo_gym.config import ConfigError, from_dict, load_config, to_dict
 
 __all__ = ["DEFAULT_LORA_TARGETS", "FullWeightsResume", "LoraSettings", "apply_overrides", "count_parameters",
            "has_accelerator", "latest_checkpoint", "print_config", "save_final", "set_torch_threads"]
@@ -129,3 +129,23 @@ class FullWeightsResume:
             return super()._load_from_checkpoint(resume_from_checkpoint, model)
         loaded = type(self.model).from_pretrained(str(ckpt), dtype=next(self.model.parameters()).dtype)
         self.model.load_state_dict(loaded.state_dict())  # strict: every key must match
+
+
+def run_cli(argv: list[str] | None, *, prog: str, description: str, config_cls, train):
+    """The command line of a trainer: ``--config YAML [--set key=value ...]``, then ``train(config)``.
+
+    A user error (a bad config, override or value: :class:`ConfigError`) is one line on stderr and exit 2, not
+    a traceback.
+    """
+    import argparse
+
+    ap = argparse.ArgumentParser(prog=prog, description=description)
+    ap.add_argument("--config", required=True, help=f"YAML file with {config_cls.__name__} fields")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="override top-level fields, YAML-typed (e.g. --set max_steps=10 output_dir=/tmp/x)")
+    args = ap.parse_args(argv)
+    try:
+        cfg = apply_overrides(load_config(args.config, config_cls), args.set)
+        return train(cfg)
+    except ConfigError as e:
+        ap.error(str(e))

@@ -34,7 +34,6 @@ per turn.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import time
@@ -42,7 +41,7 @@ from pathlib import Path
 
 from gizmo_gym.env_config import make_env
 from trainers import sft
-from trainers.common import apply_overrides, count_parameters, latest_checkpoint, print_config, save_final, \
+from trainers.common import apply_overrides, count_parameters, latest_checkpoint, print_config, run_cli, save_final, \
     set_torch_threads
 from trainers.config import ConfigError, load_config
 from trainers.grpo_trainer import GizmoGRPOTrainer, GRPORunConfig, RolloutEnvConfig, env_final_reward, grpo_args
@@ -140,11 +139,8 @@ def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> d
 
 def main(argv: list[str] | None = None) -> dict:
     """CLI: ``python -m trainers.grpo --config configs/grpo/tiny.yaml [--set key=value ...]``."""
-    ap = argparse.ArgumentParser(description="Multi-turn GRPO of a VLM policy in GizmoPlacement-v0.")
-    ap.add_argument("--config", required=True, help="YAML file with GRPORunConfig fields")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override top-level fields")
-    args = ap.parse_args(argv)
-    return train(apply_overrides(load_config(args.config, GRPORunConfig), args.set))
+    return run_cli(argv, prog="python -m trainers.grpo", description="Multi-turn GRPO of a VLM policy in GizmoPlacement-v0.",
+                   config_cls=GRPORunConfig, train=train)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ Phases, in order: config → model + processor → dataset → trainer → train
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from dataclasses import dataclass, field
@@ -24,7 +23,7 @@ from trl import SFTConfig, SFTTrainer
 # LoraSettings, apply_overrides, latest_checkpoint and set_torch_threads live in trainers.common (shared with
 # trainers.grpo); importing them from here keeps working.
 from trainers.common import (FullWeightsResume, LoraSettings, apply_overrides, count_parameters, has_accelerator,
-                             latest_checkpoint, print_config, save_final, set_torch_threads)
+                             latest_checkpoint, print_config, run_cli, save_final, set_torch_threads)
 from trainers.config import ConfigError, load_config
 from trainers.warmup import ScriptedWarmup, scripted_warmup_dataset
 
@@ -215,13 +214,8 @@ def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     """CLI: ``python -m trainers.sft --config configs/sft/tiny.yaml [--set key=value ...]``."""
-    ap = argparse.ArgumentParser(description="SFT of a VLM policy on GizmoAct expert conversations.")
-    ap.add_argument("--config", required=True, help="YAML file with SFTRunConfig fields")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="override top-level fields, YAML-typed (e.g. --set max_steps=10 output_dir=/tmp/x)")
-    args = ap.parse_args(argv)
-    cfg = apply_overrides(load_config(args.config, SFTRunConfig), args.set)
-    return train(cfg)
+    return run_cli(argv, prog="python -m trainers.sft", description="SFT of a VLM policy on GizmoAct expert conversations.",
+                   config_cls=SFTRunConfig, train=train)
 
 
 if __name__ == "__main__":
