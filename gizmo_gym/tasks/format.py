@@ -1,9 +1,14 @@
 """The task format: ``Frame``, ``Task``, and their lossless, versioned, validated file form.
 
-A task file is one ``.npz`` archive (zip of ``.npy`` members, deflate-compressed): every array is stored
-with its exact dtype and bytes, and the non-array fields go in one JSON member ``meta``. ``load_task``
-checks the format version, every field's presence, dtype, shape and finiteness, and the consistency of
-the fields with each other; any failure raises ``TaskError`` whose message starts with the field name.
+A task file is one ``.npz`` archive (zip of ``.npy`` members, deflate-compressed) named
+``<task_id>.task.npz``: every array is stored with its exact dtype and bytes, and the non-array fields go in
+one JSON member ``meta``. ``load_task`` checks the zip directory first (member names, and sizes against
+``MAX_MEMBER_BYTES`` / ``MAX_META_BYTES`` / ``MAX_TASK_BYTES``, before anything is decompressed), then each
+member's ``.npy`` header against its directory size (before the array is allocated), the format version,
+every field's presence, type, dtype, shape and finiteness, and the consistency of the fields with each other
+and with the file name. Any failure raises ``TaskError`` with the message ``"<file>: <field>: <what is
+allowed>"``; a member or meta key the format does not declare is an error too, so nothing in a file is
+silently dropped.
 
 ``TaskSet(directory)`` is a read-only sequence over the task files below a directory (one file per task,
 optionally in shard sub-folders such as the CLI's ``--shard I/N`` outputs), ordered by task id.
@@ -15,8 +20,10 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -26,14 +33,29 @@ import numpy as np
 from gizmo_gym.errors import GizmoError, TaskError
 from gizmo_gym.pose import PoseState
 
-__all__ = ["Frame", "Task", "save_task", "load_task", "TaskSet", "FORMAT_VERSION", "TASK_SUFFIX", "validate_task"]
+__all__ = ["Frame", "Task", "save_task", "load_task", "TaskSet", "FORMAT_VERSION", "TASK_SUFFIX", "validate_task",
+           "MAX_MEMBER_BYTES", "MAX_META_BYTES", "MAX_TASK_BYTES", "MAX_TASK_ID_CHARS"]
 
 #: Version of the on-disk layout. Bump on any incompatible change; ``load_task`` refuses other versions.
 FORMAT_VERSION = 1
 #: File name ending of a task file; ``TaskSet`` collects files with this ending.
 TASK_SUFFIX = ".task.npz"
 
+#: Largest uncompressed ``.npy`` member ``load_task`` reads (256 MiB: a 4096x4096 float32 depth map is 64 MiB).
+MAX_MEMBER_BYTES = 256 * 2**20
+#: Largest uncompressed ``meta.json`` member ``load_task`` reads.
+MAX_META_BYTES = 16 * 2**20
+#: Largest sum of the uncompressed member sizes of one task file (1 GiB).
+MAX_TASK_BYTES = 2**30
+#: Longest task id (the file name ``<task_id>.task.npz`` then fits the usual 255-byte limit).
+MAX_TASK_ID_CHARS = 200
+
 _DATASET_PREFIXES = ("synthetic-room", "synthetic-clutter", "ycbv", "bop:", "upstream:")
+#: The keys of ``meta.json`` in this format version (``_task_arrays`` writes exactly these).
+_META_KEYS = frozenset({"format_version", "task_id", "num_frames", "category", "referring_text", "initializer", "mismatch",
+                        "symmetry", "dataset", "provenance", "has_asset_colors", "frame_has"})
+_FRAME_ARRAYS = ("rgb", "depth", "K", "cam_to_world")
+_POSE_ARRAYS = ("center", "rotation", "size")
 
 
 @dataclass(eq=False)
@@ -135,28 +157,75 @@ def _check_array(name: str, a, dtype, shape: tuple, *, finite: bool = False) -> 
     return a
 
 
+def _short(value, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters: one line, whatever the value holds."""
+    r = repr(value)
+    return r if len(r) <= limit else r[: limit - 3] + "..."
+
+
+TASK_ID_RULE = (f"1-{MAX_TASK_ID_CHARS} printable characters (no NUL, newline or other control character), "
+                "without '/' or a backslash, not starting with '.'")
+"""What ``validate_task`` allows as a task id (it is also the file stem)."""
+
+
+def task_id_problem(task_id) -> str | None:
+    """Why ``task_id`` is not a valid task id (``TASK_ID_RULE``), or None when it is."""
+    if not isinstance(task_id, str):
+        return f"expected a string, got {type(task_id).__name__}"
+    if (not 1 <= len(task_id) <= MAX_TASK_ID_CHARS or not task_id.isprintable() or task_id.startswith(".")
+            or "/" in task_id or "\\" in task_id):
+        return f"expected {TASK_ID_RULE}, got {_short(task_id)}"
+    return None
+
+
+def _number_array(name: str, value, shape: tuple) -> np.ndarray:
+    """``value`` (nested lists of real numbers, or a numeric array) as float64 of ``shape`` (None: any length)."""
+    def numeric(v) -> bool:
+        if isinstance(v, (list, tuple)):
+            return all(numeric(x) for x in v)
+        if isinstance(v, np.ndarray):
+            return v.dtype.kind in "iuf"
+        return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+    want = "(" + ", ".join("N" if d is None else str(d) for d in shape) + ("," if len(shape) == 1 else "") + ")"
+    if not numeric(value):
+        raise TaskError(f"{name}: expected real numbers of shape {want}, got {_short(value)}")
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):  # ragged
+        raise TaskError(f"{name}: expected real numbers of shape {want}, got a ragged list {_short(value)}") from None
+    if a.ndim != len(shape) or any(d is not None and d != n for d, n in zip(shape, a.shape)):
+        raise TaskError(f"{name}: expected real numbers of shape {want}, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise TaskError(f"{name}: expected finite numbers, got {_short(value)}")
+    return a
+
+
 def _check_symmetry(sym) -> None:
     if sym is None:
         return
-    if not isinstance(sym, dict) or sym.get("type") not in ("discrete", "continuous"):
-        raise TaskError("symmetry: expected None or a dict with type 'discrete' or 'continuous'")
+    kinds = {"discrete": "rotations", "continuous": "axis"}
+    if not isinstance(sym, dict) or sym.get("type") not in kinds or set(sym) != {"type", kinds[sym["type"]]}:
+        raise TaskError("symmetry: expected null, {'type': 'discrete', 'rotations': [3x3, ...]} or "
+                        f"{{'type': 'continuous', 'axis': [x, y, z]}}, got {_short(sym)}")
     if sym["type"] == "discrete":
-        rots = np.asarray(sym.get("rotations", []), dtype=np.float64)
-        if rots.ndim != 3 or rots.shape[1:] != (3, 3) or len(rots) == 0:
-            raise TaskError("symmetry.rotations: expected a non-empty list of 3x3 matrices")
-        for r in rots:
+        rots = _number_array("symmetry.rotations", sym["rotations"], (None, 3, 3))
+        if len(rots) == 0:
+            raise TaskError("symmetry.rotations: expected a non-empty list of 3x3 rotation matrices, got []")
+        for i, r in enumerate(rots):
             if not np.allclose(r.T @ r, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
-                raise TaskError("symmetry.rotations: contains a matrix that is not a proper rotation")
+                raise TaskError(f"symmetry.rotations[{i}]: expected a proper rotation (R^T R = I, det R = +1)")
     else:
-        axis = np.asarray(sym.get("axis", []), dtype=np.float64)
-        if axis.shape != (3,) or not np.isfinite(axis).all() or abs(np.linalg.norm(axis) - 1) > 1e-6:
-            raise TaskError("symmetry.axis: expected a unit 3-vector")
+        axis = _number_array("symmetry.axis", sym["axis"], (3,))
+        if abs(np.linalg.norm(axis) - 1) > 1e-6:
+            raise TaskError(f"symmetry.axis: expected a unit 3-vector, got norm {np.linalg.norm(axis):.6g}")
 
 
 def validate_task(task: Task) -> None:
     """Check every field of ``task``; raise ``TaskError`` naming the first bad field."""
-    if not isinstance(task.task_id, str) or not task.task_id or "/" in task.task_id or os.sep in task.task_id:
-        raise TaskError("task_id: expected a non-empty string without path separators")
+    why = task_id_problem(task.task_id)
+    if why:
+        raise TaskError(f"task_id: {why}")
     _check_array("scene_points", task.scene_points, np.float32, (None, 3), finite=True)
     _check_array("scene_colors", task.scene_colors, np.uint8, (len(task.scene_points), 3))
     if not isinstance(task.frames, list) or not task.frames:
@@ -176,7 +245,7 @@ def validate_task(task: Task) -> None:
         c2w = _check_array(f"{p}.cam_to_world", f.cam_to_world, np.float64, (4, 4), finite=True)
         r = c2w[:3, :3]
         if not np.allclose(r.T @ r, np.eye(3), atol=1e-5) or np.linalg.det(r) < 0 or not np.allclose(c2w[3], [0, 0, 0, 1]):
-            raise TaskError(f"{p}.cam_to_world: not a rigid transform")
+            raise TaskError(f"{p}.cam_to_world: expected a rigid transform (R^T R = I, det R = +1, last row [0, 0, 0, 1])")
         if f.mask is not None:
             _check_array(f"{p}.mask", f.mask, np.bool_, (h, w))
         if f.box2d is not None:
@@ -196,7 +265,7 @@ def validate_task(task: Task) -> None:
         raise TaskError("asset_vertices: not canonical (axis-aligned box centred at 0 with unit extents)")
     fcs = _check_array("asset_faces", task.asset_faces, np.int32, (None, 3))
     if len(fcs) == 0 or fcs.min() < 0 or fcs.max() >= len(v):
-        raise TaskError("asset_faces: empty or indexes outside asset_vertices")
+        raise TaskError(f"asset_faces: expected a non-empty list of triangles indexing asset_vertices (0..{len(v) - 1})")
     if task.asset_colors is not None:
         _check_array("asset_colors", task.asset_colors, np.uint8, (len(v), 3))
     for name in ("target", "initial"):
@@ -205,7 +274,7 @@ def validate_task(task: Task) -> None:
     _check_symmetry(task.symmetry)
     _check_array("object_points", task.object_points, np.float32, (None, 3), finite=True)
     if len(task.object_points) == 0:
-        raise TaskError("object_points: empty")
+        raise TaskError("object_points: expected at least one point, got none")
     if not isinstance(task.provenance, dict):
         raise TaskError("provenance: expected a dict")
 
@@ -251,11 +320,38 @@ def _task_arrays(task: Task) -> tuple[dict[str, np.ndarray], dict]:
     return arrays, meta
 
 
+def _as_json_value(v):
+    """``v`` as ``json.loads`` gives it back (tuples become lists); used to check that nothing changes."""
+    if isinstance(v, (list, tuple)):
+        return [_as_json_value(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _as_json_value(x) for k, x in v.items()}
+    return v
+
+
 def _to_json(meta: dict) -> bytes:
-    try:
-        return json.dumps(meta, sort_keys=True, allow_nan=False).encode("utf-8")
-    except (TypeError, ValueError) as e:
-        raise TaskError(f"provenance/symmetry: not JSON-serialisable ({e})") from None
+    for name in ("symmetry", "provenance"):
+        try:
+            blob = json.dumps(meta[name], sort_keys=True, allow_nan=False)
+        except (TypeError, ValueError, RecursionError) as e:
+            raise TaskError(f"{name}: expected JSON data (str keys; str, int, finite float, bool, None, lists, dicts), "
+                            f"{type(e).__name__}: {e}") from None
+        if json.loads(blob) != _as_json_value(meta[name]):
+            raise TaskError(f"{name}: would change when written as JSON (expected str keys; str, int, finite float, "
+                            "bool, None, lists, dicts)")
+    return json.dumps(meta, sort_keys=True, allow_nan=False).encode("utf-8")
+
+
+def _show(path: Path) -> str:
+    """A path for a one-line message (``repr`` when it holds a newline or another unprintable character)."""
+    s = str(path)
+    return s if s.isprintable() else repr(s)
+
+
+def _check_file_name(path: Path, task_id: str) -> None:
+    if path.name != task_id + TASK_SUFFIX:
+        raise TaskError(f"task_id: {_short(task_id)} does not match the file name {_short(path.name)} "
+                        f"(a task file is named <task_id>{TASK_SUFFIX})")
 
 
 def save_task(task: Task, path: str | os.PathLike, *, compress: bool = True) -> Path:
@@ -267,15 +363,24 @@ def save_task(task: Task, path: str | os.PathLike, *, compress: bool = True) -> 
 
     Args:
         task: the task to write.
-        path: destination file; conventionally ``<dir>/<task_id>.task.npz``.
+        path: destination file, named ``<task_id>.task.npz`` (``task_path(dir, task.task_id)``).
         compress: deflate the members (lossless; smaller, slower).
 
     Returns:
         The path written.
+
+    Raises:
+        TaskError: ``"<path>: <field>: <what is allowed>"`` for an invalid task or a file name other than
+            ``<task_id>.task.npz``; nothing is written.
     """
-    validate_task(task)
-    arrays, meta = _task_arrays(task)
     path = Path(path)
+    try:
+        validate_task(task)
+        _check_file_name(path, task.task_id)
+        arrays, meta = _task_arrays(task)
+        blob = _to_json(meta)
+    except TaskError as e:
+        raise TaskError(f"{_show(path)}: {e}") from None
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     mode = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
@@ -285,7 +390,7 @@ def save_task(task: Task, path: str | os.PathLike, *, compress: bool = True) -> 
         return info
 
     with zipfile.ZipFile(tmp, "w", compression=mode, compresslevel=1 if compress else None) as zf:
-        zf.writestr(member("meta.json"), _to_json(meta))
+        zf.writestr(member("meta.json"), blob)
         for key, arr in arrays.items():
             buf = io.BytesIO()
             np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
@@ -294,32 +399,83 @@ def save_task(task: Task, path: str | os.PathLike, *, compress: bool = True) -> 
     return path
 
 
+#: What reading a damaged or hostile archive member can raise (zlib: corrupt deflate data; NotImplementedError:
+#: an unsupported compression method; RuntimeError: an encrypted member; RecursionError: deeply nested JSON).
+_READ_ERRORS = (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError, NotImplementedError, RuntimeError)
+
+
+def _field_of(member: str) -> str:
+    """The field a member name stands for, shown on one line (``"meta.json"`` is ``meta``)."""
+    name = "meta" if member == "meta.json" else member.removesuffix(".npy")
+    return name if name.isprintable() and len(name) <= 80 else _short(name)
+
+
 class _Reader:
+    """Members of an open task archive, with every size checked before anything is read."""
+
     def __init__(self, zf: zipfile.ZipFile):
         self.zf = zf
-        self.names = set(zf.namelist())
+        self.infos = {}
+        for info in zf.infolist():
+            if info.filename in self.infos:
+                raise TaskError(f"{_field_of(info.filename)}: stored twice in the archive (expected each member once)")
+            self.infos[info.filename] = info
+        for name, info in self.infos.items():
+            cap = MAX_META_BYTES if name == "meta.json" else MAX_MEMBER_BYTES
+            if info.file_size > cap:
+                raise TaskError(f"{_field_of(name)}: the archive declares {info.file_size} bytes, "
+                                f"more than the {cap} allowed per member")
+        total = sum(i.file_size for i in self.infos.values())
+        if total > MAX_TASK_BYTES:
+            raise TaskError(f"file: the archive declares {total} bytes in all, more than the {MAX_TASK_BYTES} allowed")
 
-    def get(self, key: str, optional: bool = False) -> np.ndarray | None:
+    def get(self, key: str) -> np.ndarray:
         member = key + ".npy"
-        if member not in self.names:
-            if optional:
-                return None
+        if member not in self.infos:
             raise TaskError(f"{key}: missing from the task file")
+        declared = self.infos[member].file_size
         try:
-            data = self.zf.read(member)
-            return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)
-        except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
-            raise TaskError(f"{key}: corrupt in the task file ({type(e).__name__}: {e})") from None
+            with self.zf.open(member) as fh:  # the header first: the array it declares must be the member's size
+                version = np.lib.format.read_magic(fh)
+                if version == (1, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+                elif version == (2, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+                else:
+                    raise TaskError(f"{key}: expected .npy format 1.0 or 2.0, got {version}")
+                expected = fh.tell() + math.prod(shape) * dtype.itemsize
+            if dtype.hasobject:
+                raise TaskError(f"{key}: expected an array of numbers or booleans, got dtype {dtype}")
+            if expected != declared:
+                raise TaskError(f"{key}: the .npy header declares a {dtype} array of shape {shape} ({expected} bytes) "
+                                f"but the archive declares {declared} bytes for the member; expected them to agree")
+            with self.zf.open(member) as fh:
+                arr = np.lib.format.read_array(fh, allow_pickle=False)
+                fh.read(1)  # at the end of the member: makes the zip module check its CRC
+            return arr
+        except TaskError:
+            raise
+        except _READ_ERRORS as e:
+            raise TaskError(f"{key}: corrupt in the task file ({type(e).__name__}: {_short(str(e), 120)})") from None
 
     def meta(self) -> dict:
-        if "meta.json" not in self.names:
+        if "meta.json" not in self.infos:
             raise TaskError("meta: missing from the task file")
+        def no_duplicates(pairs):
+            keys = [k for k, _ in pairs]
+            if len(set(keys)) != len(keys):
+                dup = next(k for k in keys if keys.count(k) > 1)
+                raise TaskError(f"meta: key {_short(dup)} appears twice in an object (expected each key once)")
+            return dict(pairs)
+
         try:
-            meta = json.loads(self.zf.read("meta.json").decode("utf-8"))
-        except (zipfile.BadZipFile, ValueError, UnicodeDecodeError, OSError) as e:
-            raise TaskError(f"meta: corrupt in the task file ({type(e).__name__}: {e})") from None
+            meta = json.loads(self.zf.read("meta.json").decode("utf-8"), object_pairs_hook=no_duplicates)
+        except TaskError:
+            raise
+        except (*_READ_ERRORS, UnicodeDecodeError) as e:
+            raise TaskError(f"meta: corrupt in the task file ({type(e).__name__}: {_short(str(e), 120)})") from None
         if not isinstance(meta, dict):
-            raise TaskError("meta: expected a JSON object")
+            raise TaskError(f"meta: expected a JSON object, got {type(meta).__name__}")
         return meta
 
 
@@ -329,8 +485,41 @@ def _meta_field(meta: dict, key: str):
     return meta[key]
 
 
+def _check_layout(meta: dict, rd: _Reader) -> list[tuple[bool, bool]]:
+    """Check the meta's keys and layout fields and that the archive holds exactly the members they declare;
+    return ``frame_has`` as (has_mask, has_box2d) pairs."""
+    unknown = sorted(set(meta) - _META_KEYS)
+    if unknown:
+        raise TaskError(f"meta: unknown key(s) {_short(unknown)}; format {FORMAT_VERSION} has {sorted(_META_KEYS)}")
+    for key in sorted(_META_KEYS):
+        _meta_field(meta, key)
+    n = meta["num_frames"]
+    if type(n) is not int or n < 1:
+        raise TaskError(f"num_frames: expected an integer >= 1, got {_short(n)}")
+    has = meta["frame_has"]
+    if (not isinstance(has, list) or len(has) != n
+            or not all(isinstance(h, list) and len(h) == 2 and all(type(b) is bool for b in h) for h in has)):
+        raise TaskError(f"frame_has: expected num_frames ({n}) pairs [has_mask, has_box2d] of true/false, got {_short(has)}")
+    if type(meta["has_asset_colors"]) is not bool:
+        raise TaskError(f"has_asset_colors: expected true or false, got {_short(meta['has_asset_colors'])}")
+    keys = ["scene_points", "scene_colors", "asset_vertices", "asset_faces", "object_points"]
+    keys += ["asset_colors"] * meta["has_asset_colors"]
+    keys += [f"{pose}.{k}" for pose in ("target", "initial") for k in _POSE_ARRAYS]
+    for i, (has_mask, has_box) in enumerate(has):
+        keys += [f"frames[{i}].{k}" for k in _FRAME_ARRAYS]
+        keys += [f"frames[{i}].mask"] * has_mask + [f"frames[{i}].box2d"] * has_box
+    expected = {"meta.json", *(k + ".npy" for k in keys)}
+    extra, missing = sorted(set(rd.infos) - expected), sorted(expected - set(rd.infos))
+    if extra:
+        raise TaskError(f"{_field_of(extra[0])}: stored in the file but not declared by its meta "
+                        "(num_frames, frame_has, has_asset_colors); expected only the declared members")
+    if missing:
+        raise TaskError(f"{_field_of(missing[0])}: missing from the task file")
+    return [tuple(h) for h in has]
+
+
 def _pose(reader: _Reader, name: str) -> PoseState:
-    c, r, s = (reader.get(f"{name}.{k}") for k in ("center", "rotation", "size"))
+    c, r, s = (reader.get(f"{name}.{k}") for k in _POSE_ARRAYS)
     for k, a, shp in (("center", c, (3,)), ("rotation", r, (3, 3)), ("size", s, (3,))):
         _check_array(f"{name}.{k}", a, np.float64, shp, finite=True)
     try:
@@ -340,33 +529,42 @@ def _pose(reader: _Reader, name: str) -> PoseState:
 
 
 def load_task(path: str | os.PathLike) -> Task:
-    """Read a task written by ``save_task``; bit-exact, validated.
+    """Read a task written by ``save_task``; bit-exact, validated (module docstring: what is checked, and
+    in which order; the sizes are checked before anything large is read).
 
     Raises:
-        TaskError: the file is missing, not a task file, of another format version, or a field is
-            missing / corrupt / inconsistent. The message starts with the field name.
+        TaskError: ``"<path>: <field>: <what is allowed>"``: the file is missing, not a task file, of another
+            format version, too large, named other than ``<task_id>.task.npz``, or a field is missing / corrupt /
+            inconsistent / not declared by the format.
     """
     path = Path(path)
+    try:
+        return _load(path)
+    except TaskError as e:
+        raise TaskError(f"{_show(path)}: {e}") from None
+
+
+def _load(path: Path) -> Task:
     if not path.is_file():
-        raise TaskError(f"file: no task file at {path}")
+        raise TaskError("file: no such task file")
     try:
         zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError) as e:
-        raise TaskError(f"file: {path} is not a readable task archive ({e})") from None
+    except _READ_ERRORS as e:
+        raise TaskError(f"file: not a readable task archive ({type(e).__name__}: {_short(str(e), 120)})") from None
     with zf:
         rd = _Reader(zf)
         meta = rd.meta()
         version = _meta_field(meta, "format_version")
         if version != FORMAT_VERSION:
-            raise TaskError(f"format_version: file has {version!r}, this gizmo_gym reads {FORMAT_VERSION}")
-        n_frames = _meta_field(meta, "num_frames")
-        frame_has = _meta_field(meta, "frame_has")
-        if not isinstance(n_frames, int) or n_frames < 1 or not isinstance(frame_has, list) or len(frame_has) != n_frames:
-            raise TaskError("num_frames: inconsistent with frame_has in the task file's meta")
+            raise TaskError(f"format_version: file has {_short(version)}, this gizmo_gym reads {FORMAT_VERSION}")
+        frame_has = _check_layout(meta, rd)
+        why = task_id_problem(meta["task_id"])
+        if why:
+            raise TaskError(f"task_id: {why}")
+        _check_file_name(path, meta["task_id"])
         frames = []
-        for i in range(n_frames):
+        for i, (has_mask, has_box) in enumerate(frame_has):
             p = f"frames[{i}]"
-            has_mask, has_box = frame_has[i]
             frames.append(
                 Frame(
                     rgb=rd.get(f"{p}.rgb"),
@@ -378,23 +576,23 @@ def load_task(path: str | os.PathLike) -> Task:
                 )
             )
         task = Task(
-            task_id=_meta_field(meta, "task_id"),
+            task_id=meta["task_id"],
             scene_points=rd.get("scene_points"),
             scene_colors=rd.get("scene_colors"),
             frames=frames,
-            category=_meta_field(meta, "category"),
-            referring_text=_meta_field(meta, "referring_text"),
+            category=meta["category"],
+            referring_text=meta["referring_text"],
             asset_vertices=rd.get("asset_vertices"),
             asset_faces=rd.get("asset_faces"),
-            asset_colors=rd.get("asset_colors") if _meta_field(meta, "has_asset_colors") else None,
+            asset_colors=rd.get("asset_colors") if meta["has_asset_colors"] else None,
             target=_pose(rd, "target"),
             initial=_pose(rd, "initial"),
-            initializer=_meta_field(meta, "initializer"),
-            mismatch=_meta_field(meta, "mismatch"),
-            symmetry=_meta_field(meta, "symmetry"),
+            initializer=meta["initializer"],
+            mismatch=meta["mismatch"],
+            symmetry=meta["symmetry"],
             object_points=rd.get("object_points"),
-            dataset=_meta_field(meta, "dataset"),
-            provenance=_meta_field(meta, "provenance"),
+            dataset=meta["dataset"],
+            provenance=meta["provenance"],
         )
     validate_task(task)
     return task
@@ -443,6 +641,8 @@ class TaskSet(Sequence[Task]):
     def __getitem__(self, i):  # type: ignore[override]
         if isinstance(i, slice):
             return [self[j] for j in range(*i.indices(len(self)))]
+        if not isinstance(i, (int, np.integer)) or isinstance(i, (bool, np.bool_)):
+            raise TypeError(f"TaskSet indices must be integers or slices, not {type(i).__name__}")
         if not -len(self) <= i < len(self):
             raise IndexError(f"TaskSet index {i} out of range for {len(self)} tasks")
         return load_task(self._paths[i])

@@ -1,6 +1,7 @@
 """Task file format: bit-exact round trip, validation on save and load, corrupt files, TaskSet."""
 
 import json
+import re
 import zipfile
 
 import numpy as np
@@ -45,7 +46,7 @@ def test_round_trip_preserves_awkward_floats(tmp_path):
     t = make_small_task()
     t.scene_points[0] = [np.float32(1e-38), np.float32(-0.0), np.nextafter(np.float32(1), np.float32(2))]
     t.provenance = {"x": 0.1 + 0.2, "tiny": 5e-324}
-    _assert_identical(t, load_task(save_task(t, tmp_path / "a.task.npz")))
+    _assert_identical(t, load_task(save_task(t, task_path(tmp_path, t.task_id))))
 
 
 def test_missing_file_and_not_a_zip(tmp_path):
@@ -53,11 +54,16 @@ def test_missing_file_and_not_a_zip(tmp_path):
         load_task(tmp_path / "nope.task.npz")
     bad = tmp_path / "bad.task.npz"
     bad.write_bytes(b"not a zip at all")
+    with pytest.raises(TaskError, match=r"bad\.task\.npz: file: not a readable task archive"):
+        load_task(bad)
     with pytest.raises(TaskError, match="file"):
         load_task(bad)
 
 
-def _rewrite(src, dst, drop=None, replace=None):
+def _rewrite(src, dst_dir, drop=None, replace=None):
+    """A copy of task file ``src`` in ``dst_dir`` (same name) without member ``drop``, with ``replace``d members."""
+    dst_dir.mkdir(parents=True, exist_ok=True)
+    dst = dst_dir / src.name
     with zipfile.ZipFile(src) as zi, zipfile.ZipFile(dst, "w") as zo:
         for info in zi.infolist():
             if info.filename == drop:
@@ -66,26 +72,28 @@ def _rewrite(src, dst, drop=None, replace=None):
             if replace and info.filename in replace:
                 data = replace[info.filename]
             zo.writestr(info.filename, data)
+    return dst
 
 
 @pytest.mark.parametrize("member,field", [("scene_points.npy", "scene_points"), ("frames[0].depth.npy", "frames[0].depth"),
                                           ("target.rotation.npy", "target.rotation"), ("meta.json", "meta")])
 def test_missing_field_names_it(tmp_path, small_task, member, field):
-    p = save_task(small_task, tmp_path / "a.task.npz")
-    _rewrite(p, tmp_path / "b.task.npz", drop=member)
-    with pytest.raises(TaskError, match=field.replace("[", r"\[").replace("]", r"\]")):
-        load_task(tmp_path / "b.task.npz")
+    p = save_task(small_task, task_path(tmp_path, small_task.task_id))
+    b = _rewrite(p, tmp_path / "b", drop=member)
+    with pytest.raises(TaskError, match=re.escape(f"{b}: {field}: missing")):
+        load_task(b)
 
 
 def test_corrupt_bytes_name_the_field(tmp_path, small_task):
-    p = save_task(small_task, tmp_path / "a.task.npz", compress=False)
+    p = save_task(small_task, task_path(tmp_path, small_task.task_id), compress=False)
     raw = bytearray(p.read_bytes())
     with zipfile.ZipFile(p) as zf:
         info = zf.getinfo("scene_colors.npy")
     # flip bytes inside the stored member's data: the CRC check must catch it
     start = info.header_offset + 30 + len(info.filename) + len(info.extra) + 200
     raw[start : start + 8] = bytes(255 - b for b in raw[start : start + 8])
-    bad = tmp_path / "c.task.npz"
+    (tmp_path / "c").mkdir()
+    bad = tmp_path / "c" / p.name
     bad.write_bytes(bytes(raw))
     with pytest.raises(TaskError, match="scene_colors"):
         load_task(bad)
@@ -94,7 +102,7 @@ def test_corrupt_bytes_name_the_field(tmp_path, small_task):
 def test_wrong_dtype_shape_and_bad_pose_rejected_on_load(tmp_path, small_task):
     import io
 
-    p = save_task(small_task, tmp_path / "a.task.npz")
+    p = save_task(small_task, task_path(tmp_path, small_task.task_id))
 
     def npy(a):
         b = io.BytesIO()
@@ -109,26 +117,27 @@ def test_wrong_dtype_shape_and_bad_pose_rejected_on_load(tmp_path, small_task):
         "object_points.npy": (npy(np.full((3, 3), np.nan, np.float32)), "object_points: contains non-finite"),
     }
     for member, (data, msg) in cases.items():
-        out = tmp_path / f"x{list(cases).index(member)}.task.npz"
-        _rewrite(p, out, replace={member: data})
+        out = _rewrite(p, tmp_path / f"x{list(cases).index(member)}", replace={member: data})
         with pytest.raises(TaskError, match=msg):
             load_task(out)
 
 
 def test_format_version_checked(tmp_path, small_task):
-    p = save_task(small_task, tmp_path / "a.task.npz")
+    p = save_task(small_task, task_path(tmp_path, small_task.task_id))
     with zipfile.ZipFile(p) as zf:
         meta = json.loads(zf.read("meta.json"))
     meta["format_version"] = FORMAT_VERSION + 1
-    _rewrite(p, tmp_path / "b.task.npz", replace={"meta.json": json.dumps(meta).encode()})
-    with pytest.raises(TaskError, match="format_version"):
-        load_task(tmp_path / "b.task.npz")
+    meta["a_key_of_version_2"] = 1  # the version is reported, not the unknown key
+    b = _rewrite(p, tmp_path / "b", replace={"meta.json": json.dumps(meta).encode()})
+    with pytest.raises(TaskError, match="format_version: file has 2, this gizmo_gym reads 1"):
+        load_task(b)
 
 
 def test_validation_on_save(tmp_path, small_task):
     small_task.asset_vertices = small_task.asset_vertices * 2  # not canonical
     with pytest.raises(TaskError, match="asset_vertices: not canonical"):
-        save_task(small_task, tmp_path / "a.task.npz")
+        save_task(small_task, task_path(tmp_path, small_task.task_id))
+    assert not any(tmp_path.iterdir())
     t = make_small_task()
     t.dataset = "somewhere"
     with pytest.raises(TaskError, match="dataset"):
@@ -139,8 +148,8 @@ def test_validation_on_save(tmp_path, small_task):
         validate_task(t)
     t = make_small_task()
     t.provenance = {"x": object()}
-    with pytest.raises(TaskError, match="provenance"):
-        save_task(t, tmp_path / "b.task.npz")
+    with pytest.raises(TaskError, match="provenance: expected JSON data"):
+        save_task(t, task_path(tmp_path, t.task_id))
 
 
 def test_taskset_orders_by_id_and_searches_shards(tmp_path):

@@ -6,7 +6,7 @@ import pytest
 from gizmo_gym.errors import TaskError
 from gizmo_gym.tasks.capture import backproject, project_points
 from gizmo_gym.tasks.capture import DepthNoise
-from gizmo_gym.tasks.format import load_task, save_task
+from gizmo_gym.tasks.format import load_task, save_task, task_path
 from gizmo_gym.tasks.initializers import InitializerConfig
 from gizmo_gym.tasks.generate import TaskGenConfig, default_config, generate_scene, generate_task
 from gizmo_gym.tasks import generate as gen_mod
@@ -78,7 +78,7 @@ def test_determinism_independent_of_cache(tmp_path):
     a = generate_task(cfg, 5)
     gen_mod._CACHE.clear()
     b = generate_task(cfg, 5)
-    pa, pb = save_task(a, tmp_path / "a.task.npz"), save_task(b, tmp_path / "b.task.npz")
+    pa, pb = save_task(a, task_path(tmp_path / "a", a.task_id)), save_task(b, task_path(tmp_path / "b", b.task_id))
     ta, tb = load_task(pa), load_task(pb)
     for k in ("scene_points", "asset_vertices", "object_points"):
         assert getattr(ta, k).tobytes() == getattr(tb, k).tobytes()
