@@ -17,8 +17,10 @@ dataset, with the table's columns; :mod:`trainers.tables`), ``results.md``, ``re
 
 This module holds the run's config (:class:`EvalConfig`), the worker pool, shard merging and the CLI.
 Workers: episodes are grouped in blocks of :data:`BLOCK` consecutive tasks (a generated scene is shared by
-consecutive seeds); blocks go to a process pool; results are put back in task order, and each episode
-depends only on its (task, initializer, seed), so the output is identical whatever the worker count.
+consecutive seeds); blocks go to a process pool (:mod:`gizmo_gym.tasks.workers`: a worker whose setup raises,
+e.g. on an unknown policy, or that dies stops the run with that error instead of hanging); results are put
+back in task order, and each episode depends only on its (task, initializer, seed), so the output is
+identical whatever the worker count.
 """
 
 from __future__ import annotations
@@ -26,7 +28,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -199,11 +200,14 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         mod._WORKER["env"].close()
         mod._WORKER.clear()
     else:
+        # a worker whose setup fails (e.g. an unknown policy) or that dies stops the run with that error
+        from gizmo_gym.tasks.workers import run_in_processes
+
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the spawned workers
-        with mp.get_context("spawn").Pool(cfg.workers, initializer=mod._worker_setup, initargs=(cfg,)) as pool:
-            for res, b in zip(pool.imap(mod._run_block, blocks), blocks):  # imap keeps block order
-                results.append(res)
-                bar.update(len(b))
+        for res, b in zip(run_in_processes(mod._run_block, blocks, cfg.workers, setup=mod._worker_setup, setup_args=(cfg,)),
+                          blocks):  # in block order
+            results.append(res)
+            bar.update(len(b))
     bar.close()
     wall = time.perf_counter() - t0
     episodes = [e for r in results for e in r]

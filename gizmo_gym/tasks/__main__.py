@@ -10,14 +10,17 @@ the worker count: each depends only on the config and its seed). Seeds are dealt
 ``targets_per_scene`` so that a scene is built once. It is resumable: existing task files are skipped (they
 are written atomically) and ``DIR/generation.json`` records the config fingerprint, which must match.
 ``--shard I/N`` (``gizmo_gym.sharding``) keeps only the blocks ``b`` with ``b % N == I``, for spreading over
-machines; a bad value is a one-line error (exit status 2).
+machines. Workers are spawned processes (``gizmo_gym.tasks.workers``): a worker that fails, in its setup or in a
+task, stops the run with that error instead of hanging.
+
+Errors a user can fix (a bad flag, config, task file or output directory) print one line ``error: ...`` and
+exit with status 2, no traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -40,7 +43,12 @@ def cmd_generate(a) -> int:
     manifest = out / "generation.json"
     info = {"config": cfg.to_dict(), "fingerprint": cfg.fingerprint()}
     if manifest.is_file():
-        old = json.loads(manifest.read_text())
+        try:
+            old = json.loads(manifest.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            raise TaskError(f"{manifest}: not a generation record (invalid JSON: {e}); use a new --out") from None
+        if not isinstance(old, dict) or not isinstance(old.get("fingerprint"), str):
+            raise TaskError(f"{manifest}: fingerprint: expected a JSON object with a fingerprint string; use a new --out")
         if old.get("fingerprint") != info["fingerprint"]:
             raise TaskError(f"config: {out} was generated with another config (fingerprint {old.get('fingerprint')}); use a new --out")
     else:
@@ -62,10 +70,11 @@ def cmd_generate(a) -> int:
         for job in jobs:
             bar.update(len(generate_block(job)))
     else:
+        from gizmo_gym.tasks.workers import run_in_processes
+
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the spawned workers
-        with mp.get_context("spawn").Pool(a.workers, initializer=worker_init) as pool:
-            for res in pool.imap_unordered(generate_block, jobs):
-                bar.update(len(res))
+        for res in run_in_processes(generate_block, jobs, a.workers, setup=worker_init, ordered=False):
+            bar.update(len(res))
     bar.close()
     dt = time.perf_counter() - t0
     print(f"generate: {todo} tasks in {dt:.1f} s ({dt / max(todo, 1):.3f} s/task wall)", file=sys.stderr)
@@ -120,12 +129,15 @@ def main(argv=None) -> int:
     y.add_argument("--initializer", default="boxer")
     y.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
-    if getattr(a, "num", 1) < 0:
-        p.error("--num must be >= 0")
+    for flag, attr, lo in (("--num", "num", 0), ("--start", "start", 0), ("--workers", "workers", 1), ("--limit", "limit", 1)):
+        value = getattr(a, attr, None)
+        if value is not None and value < lo:
+            print(f"error: {flag}: expected an integer >= {lo}, got {value}", file=sys.stderr)
+            return 2
     try:
         return {"generate": cmd_generate, "stats": cmd_stats, "ycbv": cmd_ycbv}[a.cmd](a)
-    except GizmoError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (GizmoError, OSError) as e:  # OSError: an unwritable --out, a directory where a file should be, ...
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)  # one line, whatever the message holds
         return 2
 
 

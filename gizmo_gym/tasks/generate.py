@@ -29,15 +29,15 @@ from gizmo_gym.config import from_dict, load_config
 from gizmo_gym.errors import ConfigError, TaskError
 from gizmo_gym.pose import PoseState
 from gizmo_gym.tasks.capture import DepthNoise, backproject, box_of_mask, intrinsics, orbit_trajectory, project_points
-from gizmo_gym.tasks.format import Frame, Task
+from gizmo_gym.tasks.format import MAX_TASK_ID_CHARS, Frame, Task, task_id_problem
 from gizmo_gym.tasks.initializers import INITIALIZERS, InitializerConfig, make_initial_pose, observed_target_points  # noqa: F401 (re-exported)
 from gizmo_gym.tasks.meshes import COLOR_NAMES, YCB_LICENSE, procedural_colors, sample_surface, ycb_category, ycb_display_name, ycb_symmetry
 from gizmo_gym.tasks.mismatch import MISMATCHES, make_asset
 from gizmo_gym.tasks.scenes import FAMILIES, SceneLayout, build_layout, default_object_pool
 from gizmo_gym.tasks.simulate import SimulatedCapture, simulate_capture
 
-__all__ = ["TaskGenConfig", "default_config", "generate_task", "generate_scene", "Scene", "generate_block", "worker_init",
-           "observed_target_points", "GENERATOR_VERSION"]
+__all__ = ["TaskGenConfig", "TaskConfigError", "default_config", "generate_task", "generate_scene", "Scene", "generate_block",
+           "worker_init", "observed_target_points", "check_depth_noise", "check_int", "check_real", "GENERATOR_VERSION"]
 
 GENERATOR_VERSION = "gizmo_gym.tasks.generate/2"  # 2: canonical frame = tight box
 SCENE_STREAM = 1
@@ -50,34 +50,109 @@ MIN_COMPLETION_POINTS = 8
 """Fewest observed target points a ``completion`` mismatch completes from; below it the task uses ``deform``."""
 
 
+class TaskConfigError(TaskError, ConfigError):
+    """A ``TaskGenConfig`` value that is not allowed: a ``ConfigError`` (the project's config error) and a
+    ``TaskError`` (what task generation raised before), so ``except`` of either catches it."""
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)) and bool(np.isfinite(v))
+
+
+def check_int(name: str, v, lo: int, hi: int | None = None, error=None) -> None:
+    """Raise ``error`` (default ``TaskConfigError``) ``"<name>: expected an integer from <lo> to <hi>, got <v>"``
+    unless ``v`` is an integer (not a bool) with ``lo <= v <= hi`` (``hi`` None: no upper bound)."""
+    if not (_is_int(v) and lo <= v and (hi is None or v <= hi)):
+        want = f"an integer >= {lo}" if hi is None else f"an integer from {lo} to {hi}"
+        raise (error or TaskConfigError)(f"{name}: expected {want}, got {v!r}")
+
+
+def check_real(name: str, v, lo: float, hi: float | None = None, *, lo_open: bool = False, hi_open: bool = False,
+                error=None) -> None:
+    """Raise ``error`` (default ``TaskConfigError``) naming ``name`` and the interval unless ``v`` is a finite number
+    (not a bool) in it (``lo_open`` / ``hi_open``: that end excluded; ``hi`` None: no upper bound)."""
+    ok = _is_real(v) and (v > lo if lo_open else v >= lo) and (hi is None or (v < hi if hi_open else v <= hi))
+    if not ok:
+        if hi is None:
+            want = f"a finite number {'>' if lo_open else '>='} {lo}"
+        else:
+            want = f"a finite number in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+        raise (error or TaskConfigError)(f"{name}: expected {want}, got {v!r}")
+
+
+def check_depth_noise(noise: DepthNoise, prefix: str = "depth_noise.", error=None) -> None:
+    """Check every ``DepthNoise`` field; raise ``error`` (default ``TaskConfigError``) naming ``<prefix><field>``
+    and the allowed range (also used by ``upstream.synthetic.SyntheticCaptureConfig``)."""
+    if not isinstance(noise, DepthNoise):
+        raise (error or TaskConfigError)(f"{prefix.rstrip('.')}: expected a DepthNoise, got {type(noise).__name__}")
+    n, kw = noise, {"error": error}
+    check_real(prefix + "min_range_m", n.min_range_m, 0.0, **kw)
+    check_real(prefix + "max_range_m", n.max_range_m, n.min_range_m if _is_real(n.min_range_m) else 0.0, lo_open=True, **kw)
+    check_real(prefix + "edge_rel_jump", n.edge_rel_jump, 0.0, lo_open=True, **kw)
+    check_int(prefix + "edge_dilate_px", n.edge_dilate_px, 0, 64, **kw)
+    check_real(prefix + "grazing_start_deg", n.grazing_start_deg, 0.0, 90.0, hi_open=True, **kw)
+    check_real(prefix + "grazing_full_deg", n.grazing_full_deg, n.grazing_start_deg, 90.0, lo_open=True, **kw)
+    check_real(prefix + "dropout", n.dropout, 0.0, 1.0, **kw)
+    check_real(prefix + "sigma0_m", n.sigma0_m, 0.0, **kw)
+    check_real(prefix + "sigma2", n.sigma2, 0.0, **kw)
+    check_int(prefix + "noise_block_px", n.noise_block_px, 1, **kw)
+    check_real(prefix + "baseline_m", n.baseline_m, 0.0, lo_open=True, **kw)
+    check_int(prefix + "subpixel", n.subpixel, 1, **kw)
+    check_real(prefix + "storage_step_m", n.storage_step_m, 0.0, lo_open=True, **kw)
+    if not isinstance(n.enabled, (bool, np.bool_)):
+        raise (error or TaskConfigError)(f"{prefix}enabled: expected true or false, got {n.enabled!r}")
+
+
+def _check_initializer_config(c: InitializerConfig) -> None:
+    if not isinstance(c, InitializerConfig):
+        raise TaskConfigError(f"initializer_config: expected an InitializerConfig, got {type(c).__name__}")
+    p = "initializer_config."
+    check_real(p + "random_rot_deg", c.random_rot_deg, 0.0, 180.0)
+    for k in ("random_trans_rel", "boxer_trans_rel", "sam3d_trans_rel", "boxer_rot_deg", "sam3d_rot_deg"):
+        check_real(p + k, getattr(c, k), 0.0)
+    for k in ("random_log_scale", "boxer_log_scale", "sam3d_log_scale"):
+        check_real(p + k, getattr(c, k), 0.0, 5.0)
+    check_real(p + "any6d_pct", c.any6d_pct, 0.0, 50.0, hi_open=True)
+    check_int(p + "any6d_min_points", c.any6d_min_points, 1)
+
+
 @dataclass
 class TaskGenConfig:
     """Configuration of synthetic task generation (one YAML file in ``configs/tasks/``).
 
     Attributes:
-        name: prefix of the task ids (``<name>-<seed:07d>``).
-        base_seed: mixed into every seed, so two sets with different ``base_seed`` share no scene.
+        name: prefix of the task ids (``<name>-<seed:07d>``): a valid task id (``format.TASK_ID_RULE``) of at most
+            ``MAX_TASK_ID_CHARS - 8`` characters.
+        base_seed: mixed into every seed (>= 0), so two sets with different ``base_seed`` share no scene.
         families: scene families, used round-robin by scene index (``"room"``, ``"clutter"``).
         objects_per_scene: inclusive range of the number of objects placed per scene.
         targets_per_scene: consecutive task seeds sharing one scene (each with another target object).
-        near_duplicate_prob: probability that a placed object gets a twin (same object or same category)
-            next to it.
-        object_names: YCB object names to draw from; None = every object with a 6-40 cm box diagonal.
-        num_frames: frames of the simulated capture (10-60).
-        width: capture width in pixels.
-        height: capture height in pixels.
-        hfov_deg: horizontal field of view of the capture camera (degrees).
-        keep_frames: frames kept per task, best-visible first.
-        min_visible_px: fewest visible target pixels for a frame to be kept.
-        max_points: cap on the fused scene cloud.
-        voxel_m: voxel size of the fusion (m).
-        object_samples: surface samples of the true object stored in ``Task.object_points``.
+        near_duplicate_prob: probability in [0, 1] that a placed object gets a twin (same object or same
+            category) next to it.
+        object_names: YCB object names to draw from (a non-empty list of ``meshes.ycb_names()``); None = every
+            object with a 6-40 cm box diagonal.
+        num_frames: frames of the simulated capture (1-120; 10-60 is realistic).
+        width: capture width in pixels (16-2048).
+        height: capture height in pixels (16-2048).
+        hfov_deg: horizontal field of view of the capture camera (degrees, in (0, 180)).
+        keep_frames: frames kept per task, best-visible first (1 to ``num_frames``).
+        min_visible_px: fewest visible target pixels for a frame to be kept (>= 1).
+        max_points: cap on the fused scene cloud (>= 100).
+        voxel_m: voxel size of the fusion (m, > 0).
+        object_samples: surface samples of the true object stored in ``Task.object_points`` (>= 16).
         depth_noise: parameters of the depth-noise model (``capture.DepthNoise``).
         initializer: initial-pose distribution, one of ``INITIALIZERS``.
         initializer_config: its ranges (``initializers.InitializerConfig``).
         mismatches: asset mismatch kinds drawn uniformly per task (``mismatch.MISMATCHES``).
-        mismatch_level: inclusive range of the mismatch level, drawn uniformly per task.
-        scene_cache_size: scenes kept in memory per process.
+        mismatch_level: inclusive range of the mismatch level, drawn uniformly per task (0 <= min <= max <= 1).
+        scene_cache_size: scenes kept in memory per process (>= 1).
+
+    Every value is checked on construction (``validate``); a value outside the range given here raises
+    ``TaskConfigError`` ``"<field>: expected <what is allowed>, got <value>"`` (``from_yaml``: ``"config: <file>: <field>: ..."``).
     """
 
     name: str = "synthetic"
@@ -115,48 +190,65 @@ class TaskGenConfig:
         self.validate()
 
     def validate(self) -> None:
-        """Raise ``TaskError`` naming the first out-of-range field."""
+        """Raise ``TaskConfigError`` naming the first field outside what the class docstring allows."""
+        if not isinstance(self.name, str) or task_id_problem(self.name) or len(self.name) > MAX_TASK_ID_CHARS - 8:
+            raise TaskConfigError(f"name: expected a task id prefix (1-{MAX_TASK_ID_CHARS - 8} printable characters, without "
+                                  f"'/' or a backslash, not starting with '.'), got {self.name!r}")
+        check_int("base_seed", self.base_seed, 0)
         bad = [f for f in self.families if f not in FAMILIES]
         if not self.families or bad:
-            raise TaskError(f"families: expected a non-empty subset of {list(FAMILIES)}, got {list(self.families)}")
-        lo, hi = self.objects_per_scene
-        if not 1 <= lo <= hi <= 30:
-            raise TaskError(f"objects_per_scene: expected 1 <= min <= max <= 30, got {list(self.objects_per_scene)}")
-        if not 1 <= self.targets_per_scene <= 64:
-            raise TaskError("targets_per_scene: expected 1..64")
-        if not 1 <= self.num_frames <= 120:
-            raise TaskError("num_frames: expected 1..120 (10-60 is realistic)")
-        if not (16 <= self.width <= 2048 and 16 <= self.height <= 2048):
-            raise TaskError("width/height: expected 16..2048 pixels")
-        if not 1 <= self.keep_frames <= self.num_frames:
-            raise TaskError("keep_frames: expected 1..num_frames")
-        if self.max_points < 100 or self.voxel_m < 0 or self.object_samples < 16:
-            raise TaskError("max_points/voxel_m/object_samples: out of range")
+            raise TaskConfigError(f"families: expected a non-empty subset of {list(FAMILIES)}, got {list(self.families)}")
+        ops = self.objects_per_scene
+        if len(ops) != 2 or not all(_is_int(x) for x in ops) or not 1 <= ops[0] <= ops[1] <= 30:
+            raise TaskConfigError(f"objects_per_scene: expected [min, max] integers with 1 <= min <= max <= 30, got {list(ops)}")
+        check_int("targets_per_scene", self.targets_per_scene, 1, 64)
+        check_real("near_duplicate_prob", self.near_duplicate_prob, 0.0, 1.0)
+        if self.object_names is not None:
+            from gizmo_gym.tasks.meshes import ycb_names
+
+            unknown = [n for n in self.object_names if n not in ycb_names()]
+            if not self.object_names or unknown:
+                raise TaskConfigError("object_names: expected null (the default pool) or a non-empty list of YCB names "
+                                      "(gizmo_gym.tasks.meshes.ycb_names(), e.g. '025_mug'), got "
+                                      + (f"unknown name(s) {unknown[:8]}" if unknown else "[]"))
+        check_int("num_frames", self.num_frames, 1, 120)
+        check_int("width", self.width, 16, 2048)
+        check_int("height", self.height, 16, 2048)
+        check_real("hfov_deg", self.hfov_deg, 0.0, 180.0, lo_open=True, hi_open=True)
+        check_int("keep_frames", self.keep_frames, 1, self.num_frames)
+        check_int("min_visible_px", self.min_visible_px, 1)
+        check_int("max_points", self.max_points, 100)
+        check_real("voxel_m", self.voxel_m, 0.0, lo_open=True)
+        check_int("object_samples", self.object_samples, 16)
+        check_depth_noise(self.depth_noise)
         if self.initializer not in INITIALIZERS:
-            raise TaskError(f"initializer: expected one of {list(INITIALIZERS)}, got {self.initializer!r}")
+            raise TaskConfigError(f"initializer: expected one of {list(INITIALIZERS)}, got {self.initializer!r}")
+        _check_initializer_config(self.initializer_config)
         bad = [m for m in self.mismatches if m not in MISMATCHES]
         if not self.mismatches or bad:
-            raise TaskError(f"mismatches: expected a non-empty subset of {list(MISMATCHES)}, got {list(self.mismatches)}")
-        a, b = self.mismatch_level
-        if not 0 <= a <= b <= 1:
-            raise TaskError("mismatch_level: expected 0 <= min <= max <= 1")
+            raise TaskConfigError(f"mismatches: expected a non-empty subset of {list(MISMATCHES)}, got {list(self.mismatches)}")
+        lv = self.mismatch_level
+        if len(lv) != 2 or not all(_is_real(x) for x in lv) or not 0 <= lv[0] <= lv[1] <= 1:
+            raise TaskConfigError(f"mismatch_level: expected [min, max] with 0 <= min <= max <= 1, got {list(lv)}")
+        check_int("scene_cache_size", self.scene_cache_size, 1)
 
     @classmethod
     def from_dict(cls, d: dict) -> "TaskGenConfig":
-        """Build a config from a mapping (``gizmo_gym.config.from_dict``: unknown keys and mistyped values raise
-        ``TaskError`` naming the field)."""
+        """Build a config from a mapping (``gizmo_gym.config.from_dict``): an unknown key, a mistyped value or a
+        value out of range raises ``TaskConfigError`` ``"config: <field>: ..."``."""
         try:
             return from_dict(cls, d)
         except ConfigError as e:
-            raise TaskError(f"config: {e}") from None
+            raise TaskConfigError(f"config: {e}") from None
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "TaskGenConfig":
-        """Load a YAML config (``gizmo_gym.config.load_config``: the ``TaskError`` names the file and the field)."""
+        """Load a YAML config (``gizmo_gym.config.load_config``): any problem raises ``TaskConfigError``
+        ``"config: <file>: <field>: <what is allowed>"``."""
         try:
             return load_config(path, cls)
         except ConfigError as e:
-            raise TaskError(f"config: {e}") from None
+            raise TaskConfigError(f"config: {e}") from None
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -180,7 +272,7 @@ def _nested(cls, data: dict, field_name: str):
     try:
         return from_dict(cls, data, prefix=f"{field_name}.")
     except ConfigError as e:
-        raise TaskError(f"config: {e}") from None
+        raise TaskConfigError(f"config: {e}") from None
 
 
 #: A small, fast pool for the env's embedded default (well-known shapes, 6-30 cm).

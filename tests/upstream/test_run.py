@@ -182,6 +182,37 @@ def test_config_rejects_unknown_keys_and_bad_values(tmp_path):
     assert RunConfigError is ConfigError and issubclass(RunConfigError, ValueError)
 
 
+SYNTHETIC_BAD = [  # (synthetic section of a YAML driver config, field, what is allowed and the value shown)
+    ("{voxel_m: 0}", "voxel_m", "a finite number > 0.0, got 0.0"),
+    ("{voxel_m: .nan}", "voxel_m", "a finite number > 0.0, got nan"),
+    ("{near_duplicate_prob: 2}", "near_duplicate_prob", "a finite number in [0.0, 1.0], got 2.0"),
+    ("{object_names: []}", "object_names", "a non-empty list of YCB names (gizmo_gym.tasks.meshes.ycb_names(), "
+                                           "e.g. '025_mug'), got []"),
+    ("{object_names: [025_mug, 999_unicorn]}", "object_names", "a non-empty list of YCB names"),
+    ("{base_seed: -1}", "base_seed", "an integer >= 0, got -1"),
+    ("{hfov_deg: 180}", "hfov_deg", "a finite number in (0.0, 180.0), got 180.0"),
+    ("{max_points: 0}", "max_points", "an integer >= 100, got 0"),
+    ("{min_visible_px: -1}", "min_visible_px", "an integer >= 0, got -1"),
+    ("{speed_variation: .nan}", "speed_variation", "a finite number in [0.0, 1.0), got nan"),
+    ("{max_attempts: 0}", "max_attempts", "an integer >= 1, got 0"),
+    ("{depth_noise: {dropout: 2}}", "depth_noise.dropout", "a finite number in [0.0, 1.0], got 2.0"),
+    ("{depth_noise: {baseline_m: 0}}", "depth_noise.baseline_m", "a finite number > 0.0, got 0.0"),
+]
+
+
+@pytest.mark.parametrize("section,field,allowed", SYNTHETIC_BAD, ids=[b[0] for b in SYNTHETIC_BAD])
+def test_synthetic_capture_values_out_of_range_name_file_field_and_range(tmp_path, capsys, section, field, allowed):
+    # before: voxel_m 0, near_duplicate_prob 2 and a NaN were accepted, base_seed -1 crashed inside numpy
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(f"synthetic: {section}\n")
+    with pytest.raises(ConfigError) as e:
+        load_run_config(bad)
+    assert str(e.value).startswith(f"{bad}: synthetic.{field}: expected {allowed}"), str(e.value)
+    assert main(["--capture", "synthetic:0", "--policy", "noop", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {bad}: synthetic.{field}: expected ") and err.count("\n") == 1
+
+
 def test_env_section_is_the_env_config_and_max_frames_is_the_bridges():
     assert RunConfig().env == EnvConfig(image_size=64, ortho=False)  # no env section: the driver's default
     cfg = from_dict(RunConfig, {"env": {"max_turns": 5, "invalid_action": "reject"}, "bridge": {"max_frames": 3}})
