@@ -99,7 +99,7 @@ def _open_set(cfg: DataConfig, out: Path, fp: dict, overwrite: bool, own_tmp: Pa
         _say(f"removed {f}, a temporary file left by an older expert.generate")
     files = sorted(data.glob("shard-*.parquet"))
     problem = None
-    if man is not None and "fingerprint" not in man:
+    if man is not None and not isinstance(man.get("fingerprint"), dict):
         problem = f"was written by an older expert.generate ({MANIFEST} has no fingerprint)"
     elif man is None and files:
         problem = f"data/ holds shard files but there is no {MANIFEST} (not written by this generator)"
@@ -121,6 +121,7 @@ def _open_set(cfg: DataConfig, out: Path, fp: dict, overwrite: bool, own_tmp: Pa
     if man is None:
         man = {"format": 1, "fingerprint": fp, "config": dataclasses.asdict(cfg), "shards": {}}
         write_manifest(out, man)
+    man.setdefault("shards", {})
     return man
 
 
@@ -210,7 +211,7 @@ def generate(cfg: DataConfig, out: str | os.PathLike, *, shard_spec: tuple[int, 
         def finished(result):
             nonlocal done_convs
             s, rec, t = result
-            _record(out, fp, lambda m: m["shards"].__setitem__(shard_path(out, s).name, rec))
+            _record(out, fp, lambda m: m.setdefault("shards", {}).__setitem__(shard_path(out, s).name, rec))
             done_convs += rec["stop"] - rec["start"]
             bar.update(rec["stop"] - rec["start"])
             for k, v in t.items():

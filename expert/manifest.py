@@ -88,25 +88,28 @@ def fingerprint(cfg) -> dict:
     return json.loads(json.dumps(fp))  # tuples -> lists, as read back from the file
 
 
-def _flatten(d, prefix: str = "") -> dict:
-    if isinstance(d, dict):
-        out = {}
-        for k, v in d.items():
-            out.update(_flatten(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: d}
+_ABSENT = object()
 
 
-def fingerprint_diff(old: dict, new: dict) -> list[str]:
-    """``"field: old -> new"`` for every field where two fingerprints differ (dotted paths)."""
-    a, b = _flatten(old), _flatten(new)
-    missing = object()
+def _show(v) -> str:
+    if v is _ABSENT:
+        return "(absent)"
+    if isinstance(v, dict):
+        return f"{{{len(v)} fields}}"
+    text = repr(v)
+    return text if len(text) <= 80 else text[:77] + "..."
 
-    def show(v):
-        return "(absent)" if v is missing else repr(v)
 
-    return [f"{k}: {show(a.get(k, missing))} -> {show(b.get(k, missing))}"
-            for k in sorted(set(a) | set(b)) if a.get(k, missing) != b.get(k, missing)]
+def fingerprint_diff(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """``"field: old -> new"`` for every field where two fingerprints differ (dotted paths, sorted)."""
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k, _ABSENT), new.get(k, _ABSENT)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += fingerprint_diff(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: {_show(a)} -> {_show(b)}")
+    return out
 
 
 @contextlib.contextmanager

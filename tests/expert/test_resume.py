@@ -94,6 +94,37 @@ def test_sigkill_mid_run_then_resume_gives_the_uninterrupted_set(conf, uninterru
     assert not list((out / ".tmp").iterdir())
 
 
+KILL_IN_SECOND_WRITE = """
+import os, signal, sys
+import datasets
+write, calls = datasets.Dataset.to_parquet, []
+def killed_in_the_second_write(self, path, *args, **kwargs):
+    calls.append(path)
+    if len(calls) == 2:
+        open(path, "wb").close()  # the write has begun: an empty file, then SIGKILL
+        os.kill(os.getpid(), signal.SIGKILL)
+    return write(self, path, *args, **kwargs)
+datasets.Dataset.to_parquet = killed_in_the_second_write
+from expert.generate import main
+main(sys.argv[1:])
+"""
+
+
+def test_sigkill_during_a_shard_write_leaves_nothing_where_datasets_looks(conf, uninterrupted, tmp_path):
+    import datasets as D
+
+    out = tmp_path / "o"
+    args = ["--config", str(conf), "--num", "4", "--out", str(out), "--no-progress"]
+    proc = subprocess.run([sys.executable, "-c", KILL_IN_SECOND_WRITE, *args], cwd=ROOT, capture_output=True)
+    assert proc.returncode == -signal.SIGKILL
+    assert sorted(p.name for p in (out / "data").iterdir()) == ["shard-00000.parquet"]
+    assert [p.stat().st_size for p in (out / ".tmp").rglob("*.tmp")] == [0]  # the empty file, out of the way
+    assert D.load_dataset("parquet", data_dir=str(out / "data"), split="train")["index"] == [0, 1]
+    assert main(args) == 0
+    assert rows(out) == uninterrupted[1][:4] and not list((out / ".tmp").iterdir())
+    assert shard_bytes(out) == {k: v for k, v in uninterrupted[2].items() if k in ("shard-00000.parquet", "shard-00001.parquet")}
+
+
 def test_growing_num_writes_exactly_the_missing_conversations(conf, uninterrupted, tmp_path, capsys):
     out = tmp_path / "o"
     assert cli(conf, out, "--num", "3") == 0  # shards 0: conversations 0-1, 1: conversation 2 only
@@ -147,7 +178,10 @@ def test_fingerprint_counts_what_changes_rows_not_num_workers_or_paths(tmp_path)
     save_task(t, task_path(b, t.task_id))
     diff = fingerprint_diff(fa, fingerprint(DataConfig(env=EnvConfig(tasks=str(b), image_size=32))))
     assert len(diff) == 1 and diff[0].startswith("tasks.sha256: ")
-    assert "tasks.source: 'generated' -> 'files'" in fingerprint_diff(fingerprint(base), fa)
+    assert fingerprint_diff(fingerprint(base), fa) == [
+        f"tasks.config: {{{len(fingerprint(base)['tasks']['config'])} fields}} -> (absent)",
+        f"tasks.sha256: (absent) -> {fa['tasks']['sha256']!r}",
+        "tasks.source: 'generated' -> 'files'"]
 
 
 def test_truncated_or_changed_shards_are_named_on_load_and_regenerated(conf, uninterrupted, tmp_path, capsys):
