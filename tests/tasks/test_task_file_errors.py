@@ -190,20 +190,15 @@ def test_field_errors_name_the_file_in_taskset_and_the_stats_cli(tmp_path, saved
 # sizes: checked from the zip directory and the .npy header before anything large is read
 
 
-def _peak_bytes_while(fn) -> int:
+def _load_measuring_peak(path) -> tuple[int, str]:
+    """``load_task(path)``, which must fail: (peak traced allocation in bytes, the ``TaskError`` message)."""
     tracemalloc.start()
     try:
-        fn()
-        return tracemalloc.get_traced_memory()[1]
+        with pytest.raises(TaskError) as e:
+            load_task(path)
+        return tracemalloc.get_traced_memory()[1], str(e.value)
     finally:
         tracemalloc.stop()
-
-
-def _expect(path, pattern):
-    def run():
-        with pytest.raises(TaskError, match=pattern):
-            load_task(path)
-    return run
 
 
 def test_a_decompression_bomb_is_refused_before_it_is_read(tmp_path, saved):
@@ -225,9 +220,9 @@ def test_a_decompression_bomb_is_refused_before_it_is_read(tmp_path, saved):
                 left -= min(left, len(chunk))
     declared = zipfile.ZipFile(bomb).getinfo("scene_points.npy").file_size
     assert declared > MAX_MEMBER_BYTES and bomb.stat().st_size < 2**21
-    peak = _peak_bytes_while(_expect(bomb, re.escape(f"{bomb}: scene_points: the archive declares {declared} bytes, "
-                                                     f"more than the {MAX_MEMBER_BYTES} allowed per member")))
-    assert peak < declared / 20, peak
+    peak, msg = _load_measuring_peak(bomb)
+    assert peak < declared / 20, peak  # the member was not read
+    assert msg == f"{bomb}: scene_points: the archive declares {declared} bytes, more than the {MAX_MEMBER_BYTES} allowed per member"
 
 
 def test_an_npy_header_larger_than_its_member_is_refused_before_allocating(tmp_path, saved):
@@ -237,10 +232,10 @@ def test_an_npy_header_larger_than_its_member_is_refused_before_allocating(tmp_p
     bad = _copy(saved, tmp_path / "bad", members={"object_points.npy": header.getvalue() + bytes(72)})
     size = len(header.getvalue()) + 2**28 // 3 * 12
     assert size > 2**30 - 100
-    peak = _peak_bytes_while(_expect(bad, re.escape(f"{bad}: object_points: the .npy header declares a float32 array of "
-                                                    f"shape ({2**28 // 3}, 3) ({size} bytes) but the archive declares "
-                                                    f"{len(header.getvalue()) + 72} bytes for the member")))
-    assert peak < 2**25, peak
+    peak, msg = _load_measuring_peak(bad)
+    assert peak < 2**25, peak  # the declared array was not allocated
+    assert msg.startswith(f"{bad}: object_points: the .npy header declares a float32 array of shape ({2**28 // 3}, 3) "
+                          f"({size} bytes) but the archive declares {len(header.getvalue()) + 72} bytes for the member")
 
 
 def _declare_sizes(path, sizes: dict):
