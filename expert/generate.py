@@ -28,7 +28,6 @@ import argparse
 import dataclasses
 import json
 import os
-import re
 import shutil
 import sys
 import time
@@ -218,11 +217,10 @@ def generate(cfg: DataConfig, out: str | os.PathLike, *, shard_spec: tuple[int, 
                 timings[k] = timings.get(k, 0.0) + v
 
         if cfg.workers > 1 and len(jobs) > 1:
-            import multiprocessing as mp
+            from gizmo_gym.workers import run_in_processes
 
-            with mp.get_context("spawn").Pool(cfg.workers) as pool:
-                for result in pool.imap_unordered(_work_shard, jobs):
-                    finished(result)
+            for result in run_in_processes(_work_shard, jobs, cfg.workers, ordered=False):
+                finished(result)
         else:
             for job in jobs:
                 finished(_work_shard(job))
@@ -247,7 +245,7 @@ def generate(cfg: DataConfig, out: str | os.PathLike, *, shard_spec: tuple[int, 
 class _ArgumentParser(argparse.ArgumentParser):
     def error(self, message: str):
         """Every usage error is one line (no usage block), exit status 2."""
-        message = re.sub(r"^argument (\S+): \1: ", r"\1: ", " ".join(message.split()))
+        message = " ".join(message.split())
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 

@@ -21,7 +21,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("gizmo_gym", "expert", "trainers", "upstream")
 CORE = {"gizmo_gym", "gizmo_gym.errors", "gizmo_gym.config", "gizmo_gym.sharding", "gizmo_gym.pose",
-        "gizmo_gym.actions", "gizmo_gym.metrics", "gizmo_gym.rewards"}
+        "gizmo_gym.actions", "gizmo_gym.metrics", "gizmo_gym.rewards", "gizmo_gym.workers"}
 
 
 def layer(module: str) -> tuple[int, str]:

@@ -17,7 +17,7 @@ dataset, with the table's columns; :mod:`trainers.tables`), ``results.md``, ``re
 
 This module holds the run's config (:class:`EvalConfig`), the worker pool, shard merging and the CLI.
 Workers: episodes are grouped in blocks of :data:`BLOCK` consecutive tasks (a generated scene is shared by
-consecutive seeds); blocks go to a process pool (:mod:`gizmo_gym.tasks.workers`: a worker whose setup raises,
+consecutive seeds); blocks go to a process pool (:mod:`gizmo_gym.workers`: a worker whose setup raises,
 e.g. on an unknown policy, or that dies stops the run with that error instead of hanging); results are put
 back in task order, and each episode depends only on its (task, initializer, seed), so the output is
 identical whatever the worker count.
@@ -201,7 +201,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         mod._WORKER.clear()
     else:
         # a worker whose setup fails (e.g. an unknown policy) or that dies stops the run with that error
-        from gizmo_gym.tasks.workers import run_in_processes
+        from gizmo_gym.workers import run_in_processes
 
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the spawned workers
         for res, b in zip(run_in_processes(mod._run_block, blocks, cfg.workers, setup=mod._worker_setup, setup_args=(cfg,)),

@@ -10,7 +10,7 @@ the worker count: each depends only on the config and its seed). Seeds are dealt
 ``targets_per_scene`` so that a scene is built once. It is resumable: existing task files are skipped (they
 are written atomically) and ``DIR/generation.json`` records the config fingerprint, which must match.
 ``--shard I/N`` (``gizmo_gym.sharding``) keeps only the blocks ``b`` with ``b % N == I``, for spreading over
-machines. Workers are spawned processes (``gizmo_gym.tasks.workers``): a worker that fails, in its setup or in a
+machines. Workers are spawned processes (``gizmo_gym.workers``): a worker that fails, in its setup or in a
 task, stops the run with that error instead of hanging.
 
 Errors a user can fix (a bad flag, config, task file or output directory) print one line ``error: ...`` and
@@ -70,7 +70,7 @@ def cmd_generate(a) -> int:
         for job in jobs:
             bar.update(len(generate_block(job)))
     else:
-        from gizmo_gym.tasks.workers import run_in_processes
+        from gizmo_gym.workers import run_in_processes
 
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the spawned workers
         for res in run_in_processes(generate_block, jobs, a.workers, setup=worker_init, ordered=False):

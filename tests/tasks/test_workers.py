@@ -1,4 +1,4 @@
-"""Worker pools fail instead of hanging (``gizmo_gym.tasks.workers``), seen from the CLIs that use them:
+"""Worker pools fail instead of hanging (``gizmo_gym.workers``), seen from the CLIs that use them:
 ``python -m gizmo_gym.tasks generate --workers 2`` and ``python -m trainers.evaluate --workers 2``.
 
 With ``multiprocessing.Pool`` a worker setup that raises, or a worker that dies, is respawned forever and the
