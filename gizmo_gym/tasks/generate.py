@@ -32,7 +32,7 @@ from gizmo_gym.tasks.capture import DepthNoise, backproject, box_of_mask, intrin
 from gizmo_gym.tasks.format import MAX_TASK_ID_CHARS, Frame, Task, task_id_problem
 from gizmo_gym.tasks.initializers import INITIALIZERS, InitializerConfig, make_initial_pose, observed_target_points  # noqa: F401 (re-exported)
 from gizmo_gym.tasks.meshes import COLOR_NAMES, YCB_LICENSE, procedural_colors, sample_surface, ycb_category, ycb_display_name, ycb_symmetry
-from gizmo_gym.tasks.mismatch import MISMATCHES, make_asset
+from gizmo_gym.tasks.mismatch import MISMATCHES, make_asset, seen_in_canonical
 from gizmo_gym.tasks.scenes import FAMILIES, PlacedObject, SceneLayout, build_layout, default_object_pool
 from gizmo_gym.tasks.simulate import SimulatedCapture, simulate_capture
 
@@ -455,8 +455,7 @@ def _mismatched_asset(config: TaskGenConfig, obj: PlacedObject, observed: np.nda
     level = float(rng.uniform(*config.mismatch_level))
     if kind == "completion" and len(observed) < MIN_COMPLETION_POINTS:
         kind = "deform"  # too little seen to complete from; recorded in provenance
-    observed_local = ((observed - target.center) @ target.rotation) / target.size
-    view_local = target.rotation.T @ (target.center - cam_to_world[:3, 3])
+    observed_local, view_local = seen_in_canonical(observed, target, cam_to_world)
     verts, faces, minfo = make_asset(kind, obj.name, obj.canonical, level, rng, observed_local=observed_local,
                                      view_dir_local=view_local)
     return kind, verts, faces, minfo

@@ -26,7 +26,7 @@ import numpy as np
 from gizmo_gym.errors import TaskError
 from gizmo_gym.tasks.meshes import MeshData, canonicalize, category_members, load_ycb, ycb_category, ycb_frame
 
-__all__ = ["MISMATCHES", "make_asset", "deform_mesh", "cluster_decimate", "complete_from_points"]
+__all__ = ["MISMATCHES", "make_asset", "seen_in_canonical", "deform_mesh", "cluster_decimate", "complete_from_points"]
 
 #: Mismatch kinds accepted by ``make_asset``.
 MISMATCHES: tuple[str, ...] = ("exact", "deform", "decimate", "completion", "instance")
@@ -107,6 +107,23 @@ def complete_from_points(local_points: np.ndarray, view_dir_local: np.ndarray, l
     flip = ((tri.mean(1) - verts.mean(0)) * n).sum(1) < 0
     faces[flip] = faces[flip][:, ::-1]
     return verts, faces.astype(np.int32)
+
+
+def seen_in_canonical(observed: np.ndarray, target, cam_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What a camera saw of an object, in the object's canonical frame (the inputs of ``completion``).
+
+    Args:
+        observed: (N, 3) world points of the object seen by the camera.
+        target: the object's pose (a ``PoseState``: world = centre + R (size * local)).
+        cam_to_world: (4, 4) pose of the camera.
+
+    Returns:
+        ``(observed_local, view_dir_local)``: the points in the unit-box frame, and the direction from the camera
+        to the object's centre in that frame (not normalised).
+    """
+    observed_local = ((observed - target.center) @ target.rotation) / target.size
+    view_dir_local = target.rotation.T @ (target.center - cam_to_world[:3, 3])
+    return observed_local, view_dir_local
 
 
 def make_asset(kind: str, object_name: str, true_canonical: MeshData, level: float, rng: np.random.Generator, *,

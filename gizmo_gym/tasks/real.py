@@ -28,7 +28,7 @@ from gizmo_gym.tasks.capture import backproject, box_of_mask, dilate_mask, fuse_
 from gizmo_gym.tasks.format import Frame, Task
 from gizmo_gym.tasks.initializers import InitializerConfig, initial_pose_for_task, make_initial_pose  # noqa: F401 (re-exported)
 from gizmo_gym.tasks.meshes import MeshData, aligned_frame, canonicalize, detect_symmetry, load_ycb, procedural_colors, sample_surface, ycb_display_name, ycb_frame, ycb_symmetry
-from gizmo_gym.tasks.mismatch import make_asset
+from gizmo_gym.tasks.mismatch import make_asset, seen_in_canonical
 
 __all__ = ["YCBV_CLASSES", "default_ycbv_root", "load_ycbv_tasks", "load_bop_scene", "initial_pose_for_task"]
 
@@ -116,8 +116,7 @@ def _asset_colors(verts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def _real_asset(kind, name, canon: MeshData, level, rng, observed, target: PoseState, c2w):
-    local = ((observed - target.center) @ target.rotation) / target.size
-    view = target.rotation.T @ (target.center - c2w[:3, 3])
+    local, view = seen_in_canonical(observed, target, c2w)
     return make_asset(kind, name, canon, level, rng, observed_local=local, view_dir_local=view)
 
 
