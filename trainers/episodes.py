@@ -15,7 +15,7 @@ import numpy as np
 
 from gizmo_gym.errors import TaskError
 
-__all__ = ["TaskSource", "initial_pose", "episode_seed", "is_hard", "run_episode", "DEFAULT_NUM_GENERATED"]
+__all__ = ["TaskSource", "initial_pose", "episode_seed", "is_hard", "run_episode", "blank_like", "BLANK_LEVEL", "DEFAULT_NUM_GENERATED"]
 
 #: Tasks of a generated source when ``num`` is not given.
 DEFAULT_NUM_GENERATED = 20
@@ -104,8 +104,19 @@ def _metrics(info: dict) -> dict:
     return {k: float(v) for k, v in info["metrics"].items()}
 
 
+BLANK_LEVEL = 128
+"""Grey level of the constant image that replaces every image under ``blank_images``."""
+
+
+def blank_like(image):
+    """A constant grey image of the same size and mode as the PIL ``image``."""
+    from PIL import Image
+
+    return Image.new(image.mode, image.size, (BLANK_LEVEL,) * len(image.getbands()))
+
+
 def run_episode(env, policy, task, x0, initializer: str, seed: int, *, record_observations: bool = False,
-                keep=None) -> dict | None:
+                keep=None, blank_images: bool = False) -> dict | None:
     """Run one episode to its end and return its record (plain Python, JSON-serialisable).
 
     Args:
@@ -116,6 +127,9 @@ def run_episode(env, policy, task, x0, initializer: str, seed: int, *, record_ob
         seed: reset seed of the env and the policy.
         record_observations: keep every observation (for the report's re-rendered samples).
         keep: optional ``keep(initial_metrics) -> bool``; when False the episode is skipped (returns None).
+        blank_images: replace every image the policy sees by a constant grey image of the same size (the
+            control for "does the policy use its images"); the env, its metrics and recorded observations are
+            unchanged.
 
     Returns:
         A dict with the task's identity, ``initial_pose`` / ``final_pose``, ``initial_metrics`` /
@@ -137,7 +151,8 @@ def run_episode(env, policy, task, x0, initializer: str, seed: int, *, record_ob
     while not (terminated or truncated):
         if needs_images:
             conv = build_conversation(observations, actions)
-            pin = PolicyInput(conv["messages"], conv["images"], info, env)
+            images = [blank_like(im) for im in conv["images"]] if blank_images else conv["images"]
+            pin = PolicyInput(conv["messages"], images, info, env)
         else:
             pin = PolicyInput([], [], info, env)
         text = policy.act(pin)

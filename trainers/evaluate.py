@@ -78,6 +78,8 @@ class EvalConfig:
             ``env.initializer`` stay null: ``tasks`` / ``real`` and ``initializers`` pick them per episode.
         workers: processes (1 = in this process).
         shard: ``"I/N"``: evaluate only blocks ``b`` with ``b % N == I``; merge shards with ``--merge``.
+        blank_images: every image the policy sees is a constant grey image (the same episodes otherwise): the
+            control for "does the policy use its images" (meaningful for ``hf:`` policies).
         report_samples: episodes shown turn by turn in the HTML report.
         report_image_size: image size of the report's re-rendered sample episodes.
         out: output directory.
@@ -95,6 +97,7 @@ class EvalConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     workers: int = 1
     shard: str | None = None
+    blank_images: bool = False
     report_samples: int = 6
     report_image_size: int = 448
     out: str = "out/eval"
@@ -170,7 +173,8 @@ def _run_block(ks: list[int]) -> list[dict]:
         for j, name in enumerate(cfg.initializers):
             x0, init_name = initial_pose(task, k, name, cfg.seed)
             keep = (lambda m: is_hard(task, m, cfg.hard_rot_deg, cfg.hard_add_rel)) if cfg.hard else None
-            rec = run_episode(env, policy, task, x0, init_name, episode_seed(cfg.seed, k, j), keep=keep)
+            rec = run_episode(env, policy, task, x0, init_name, episode_seed(cfg.seed, k, j), keep=keep,
+                              blank_images=cfg.blank_images)
             if rec is not None:
                 rec["index"] = k
                 out.append(rec)
@@ -211,7 +215,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     bar.close()
     wall = time.perf_counter() - t0
     episodes = [e for r in results for e in r]
-    meta = {"policy": cfg.policy, "tasks": source.name, "num_tasks": sum(map(len, blocks)), "config": asdict(cfg),
+    meta = {"policy": cfg.policy + (" (images blanked)" if cfg.blank_images else ""), "tasks": source.name, "num_tasks": sum(map(len, blocks)), "config": asdict(cfg),
             "num_episodes": len(episodes), "wall_s": wall, "workers": cfg.workers, "hard": cfg.hard}
     return {"meta": meta, "episodes": episodes}
 
@@ -291,6 +295,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-turns", type=int, default=None, help="turn budget (12)")
     p.add_argument("--seed", type=int, default=None, help="seed of initial poses and policies")
     p.add_argument("--report-samples", type=int, default=None, help="episodes shown turn by turn in report.html")
+    p.add_argument("--blank-images", action="store_true", default=None,
+                   help="replace every image the policy sees by a constant grey image (the blind control)")
     p.add_argument("--no-report", action="store_true", help="skip report.html")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--merge", nargs="+", default=None, help="merge these shard output directories into --out")
@@ -301,7 +307,8 @@ def _parser() -> argparse.ArgumentParser:
 
 #: (flag attribute, EvalConfig field) of the run flags; (flag attribute, EnvConfig field) of the env flags.
 _RUN_FLAGS = (("policy", "policy"), ("num", "num"), ("tasks", "tasks"), ("real", "real"), ("hard", "hard"),
-              ("workers", "workers"), ("seed", "seed"), ("report_samples", "report_samples"))
+              ("workers", "workers"), ("seed", "seed"), ("report_samples", "report_samples"),
+              ("blank_images", "blank_images"))
 _ENV_FLAGS = (("image_size", "image_size"), ("num_views", "num_views"), ("max_turns", "max_turns"))
 
 
