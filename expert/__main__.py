@@ -19,7 +19,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m expert", description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/episode")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--initializer", default=None, choices=[None, "random", "boxer", "any6d", "sam3d"])
+    ap.add_argument("--initializer", default=None, choices=["random", "boxer", "any6d", "sam3d"],
+                    help="initial-pose distribution (default: the task's own x0)")
     ap.add_argument("--inject", action="store_true", help="DART error injection on")
     ap.add_argument("--image-size", type=int, default=448)
     a = ap.parse_args(argv)

@@ -256,7 +256,7 @@ def build_tiny_vlm(out_dir: str | Path, seed: int = 0, image_size: int = 112, ov
 
 def main(argv: list[str] | None = None) -> None:
     """CLI: ``python -m trainers.tiny --out DIR [--seed S] [--image-size PX] [--overwrite]``."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m trainers.tiny", description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--image-size", type=int, default=112)
