@@ -71,7 +71,7 @@ def _task_source(env) -> dict:
         cfg = T.TaskGenConfig.from_yaml(env.task_config) if env.task_config is not None else T.default_config()
     except TaskError as e:
         raise ConfigError(f"env.task_config: {e}") from None
-    return {"source": "generated", "config": json.loads(json.dumps(dataclasses.asdict(cfg)))}
+    return {"source": "generated", "config": cfg.identity()}
 
 
 def fingerprint(cfg) -> dict:

@@ -253,9 +253,15 @@ class TaskGenConfig:
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
+    def identity(self) -> dict:
+        """What the generated tasks depend on: the generator's version and every field but the runtime-only ones
+        (``scene_cache_size`` changes memory use, not a task). Resume checks compare this."""
+        d = {k: v for k, v in self.to_dict().items() if k not in _RUNTIME_FIELDS}
+        return json.loads(json.dumps({"generator": GENERATOR_VERSION, **d}))
+
     def fingerprint(self) -> str:
-        """Hash of every field (the CLI's resume check)."""
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+        """Hash of :meth:`identity` (the tasks CLI's resume check)."""
+        return hashlib.sha256(json.dumps(self.identity(), sort_keys=True).encode()).hexdigest()[:16]
 
     def scene_fingerprint(self) -> str:
         """Hash of the fields a scene depends on (the scene cache key): the per-task draws (initializer,
@@ -264,6 +270,7 @@ class TaskGenConfig:
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
+_RUNTIME_FIELDS = ("scene_cache_size",)
 _PER_TASK_FIELDS = ("initializer", "initializer_config", "mismatches", "mismatch_level", "scene_cache_size", "object_samples")
 
 
