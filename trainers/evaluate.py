@@ -246,6 +246,15 @@ def write_outputs(result: dict, out: str | Path, report: bool = True) -> dict:
     return rows
 
 
+def _read_json(path: Path, what: str):
+    """A JSON output of an earlier run; a missing or unreadable file is a ``ConfigError`` naming it."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{what}: {path}: missing or not valid JSON ({type(e).__name__}) -- is it the --out of a "
+                          f"trainers.evaluate run?") from None
+
+
 def merge_results(dirs: list[str | Path]) -> dict:
     """Concatenate shard outputs (``episodes.json`` + ``results.json`` meta) into one result, in task order.
 
@@ -257,9 +266,9 @@ def merge_results(dirs: list[str | Path]) -> dict:
         d = Path(d)
         if not (d / "episodes.json").is_file():
             raise ConfigError(f"merge: no episodes.json in {d}")
-        meta = json.loads((d / "results.json").read_text())["meta"]
+        meta = _read_json(d / "results.json", "merge")["meta"]
         metas.append(dict(meta, config=asdict(EvalConfig.from_dict(meta["config"]))))
-        episodes += json.loads((d / "episodes.json").read_text())
+        episodes += _read_json(d / "episodes.json", "merge")
     if len({(m["policy"], m["tasks"]) for m in metas}) != 1:
         raise ConfigError("merge: the shards come from different policies or task sets")
     order = {n: i for i, n in enumerate(metas[0]["config"]["initializers"])}
@@ -272,7 +281,7 @@ def merge_results(dirs: list[str | Path]) -> dict:
 def combine_markdown(dirs: list[str | Path], columns=None) -> str:
     """One table over several runs on the same tasks: per initializer the "before refinement" row once,
     then one row per policy (overall rows only)."""
-    return combined_markdown([json.loads((Path(d) / "results.json").read_text()) for d in dirs], columns)
+    return combined_markdown([_read_json(Path(d) / "results.json", "combine") for d in dirs], columns)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -357,7 +366,7 @@ def main(argv=None) -> int:
         write_outputs(result, cfg.out, report=not a.no_report)
         print((Path(cfg.out) / "results.md").read_text())
         return 0
-    except GizmoError as e:
+    except (GizmoError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

@@ -41,7 +41,7 @@ from pathlib import Path
 
 from gizmo_gym.env_config import make_env
 from trainers import sft
-from trainers.common import apply_overrides, count_parameters, latest_checkpoint, print_config, run_cli, save_final, \
+from trainers.common import count_parameters, latest_checkpoint, print_config, run_cli, save_final, \
     set_torch_threads
 from trainers.config import ConfigError, load_config
 from trainers.grpo_trainer import GizmoGRPOTrainer, GRPORunConfig, RolloutEnvConfig, env_final_reward, grpo_args

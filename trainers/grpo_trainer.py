@@ -263,7 +263,7 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
 
     def sample_rewards(self, seeds: list[int]) -> list[float]:
         """Roll out K episodes of each task seed with the current policy (no training) and return their final
-        rewards, grouped by seed: a fixed-task measurement of the policy for monitoring and tests."""
+        rewards as one flat list, the K rewards of each seed consecutive: a fixed-task measurement of the policy for monitoring and tests."""
         self._gen_image_cache = {}
         return [r.reward for r in self.collector.rollout_groups(list(seeds))]
 

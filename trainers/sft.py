@@ -24,7 +24,7 @@ from trl import SFTConfig, SFTTrainer
 # trainers.grpo); importing them from here keeps working.
 from trainers.common import (FullWeightsResume, LoraSettings, apply_overrides, count_parameters, has_accelerator,
                              latest_checkpoint, print_config, run_cli, save_final, set_torch_threads)
-from trainers.config import ConfigError, load_config
+from trainers.config import ConfigError
 from trainers.warmup import ScriptedWarmup, scripted_warmup_dataset
 
 __all__ = ["GizmoSFTTrainer", "LoraSettings", "SFTRunConfig", "apply_overrides", "build_trainer", "latest_checkpoint",

@@ -180,10 +180,8 @@ class RunConfig:
         parse: the parse stage (keyframes, grouping, consolidation, relations).
         generator: asset generation.
         bridge: the task of each object node.
-        env: the placement episodes: ``gizmo_gym.env_config.EnvConfig`` (documented there). Without an
-            ``env:`` section, ``default_env_config()``; a given section starts from ``EnvConfig``'s own
-            defaults (448-pixel images, orthographic views), so the shipped configs spell out every option
-            they change. ``tasks`` and ``task_config`` must stay null (each episode's task comes from the
+        env: the placement episodes: ``gizmo_gym.env_config.EnvConfig`` (documented there), starting from
+            ``default_env_config()``: a partial ``env:`` section changes only the keys it names. ``tasks`` and ``task_config`` must stay null (each episode's task comes from the
             parse) and so must ``initializer`` (``x0`` is the node's representative box).
         compose: scene composition.
         metrics: scoring.

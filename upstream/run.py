@@ -227,7 +227,7 @@ def run_episode(task, policy: str, config: RunConfig, seed: int = 0) -> EpisodeR
     """
     from gizmo_gym.env_config import make_env
     from trainers.baselines import make_policy
-    from trainers.evaluate import run_episode as evaluation_episode
+    from trainers.episodes import run_episode as evaluation_episode
 
     if policy not in POLICIES:
         raise CaptureError(f"--policy: expected one of {list(POLICIES)}, got {policy!r}")

@@ -269,3 +269,17 @@ def test_shards_written_before_env_was_nested_still_merge(random_run, tmp_path):
     assert EvalConfig.from_dict(merged["meta"]["config"]).env.image_size == 32
     write_outputs(merged, tmp_path / "m", report=True)  # the report reads the env options from meta["config"]["env"]
     assert "max 12 turns,\n1 view(s), invalid actions: terminate" in (tmp_path / "m" / "report.html").read_text()
+
+
+def test_merge_and_combine_of_a_folder_that_is_no_run_are_one_line_errors(tmp_path, capsys):
+    from trainers.evaluate import main
+
+    (tmp_path / "notarun").mkdir()
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "episodes.json").write_text("[]")
+    (tmp_path / "broken" / "results.json").write_text("{not json")
+    for argv, where in ((["--merge", str(tmp_path / "broken"), "--out", str(tmp_path / "m")], "broken/results.json"),
+                        (["--combine", str(tmp_path / "notarun"), "--out", str(tmp_path / "c.md")], "notarun/results.json")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and where in err and "Traceback" not in err and len(err.splitlines()) == 1
