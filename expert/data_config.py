@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 
+from gizmo_gym.config import check_int, check_real
 from gizmo_gym.env_config import EnvConfig
 from gizmo_gym.errors import ConfigError
 from gizmo_gym.sharding import SEED_STRIDE
@@ -23,13 +24,6 @@ SEED_MAX = 2**31 - 2
 
 def _show(value) -> str:
     return repr(list(value)) if isinstance(value, (list, tuple)) else repr(value)
-
-
-def _int(name: str, value, lo: int, hi: int | None = None, what: str | None = None) -> None:
-    """Raise ``ConfigError`` unless ``value`` is an integer (not a bool) in ``[lo, hi]``."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < lo or (hi is not None and value > hi):
-        what = what or (f"an integer from {lo} to {hi}" if hi is not None else f"an integer >= {lo}")
-        raise ConfigError(f"{name}: expected {what}, got {value!r}")
 
 
 @dataclass
@@ -106,22 +100,22 @@ class DataConfig:
         inits = self.initializers
         if not isinstance(inits, (list, tuple)) or not inits or any(i not in INITIALIZERS for i in inits):
             raise ConfigError(f"initializers: expected a non-empty list of {list(INITIALIZERS)}, got {_show(inits)}")
-        _int("num", self.num, 0)
-        _int("seed", self.seed, 0, SEED_MAX)
+        check_int("num", self.num, 0)
+        check_int("seed", self.seed, 0, SEED_MAX)
         if not isinstance(self.inject, bool):
             raise ConfigError(f"inject: expected true or false, got {self.inject!r}")
         p = self.inject_prob
         if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 <= p <= 1.0:  # NaN fails the range
             raise ConfigError(f"inject_prob: expected a number from 0 to 1, got {p!r}")
-        _int("inject_max", self.inject_max, 0)
+        check_int("inject_max", self.inject_max, 0)
         if self.history not in HISTORY_MODES:
             raise ConfigError(f"history: expected one of {list(HISTORY_MODES)}, got {self.history!r}")
         if self.max_image_turns is not None:
-            _int("max_image_turns", self.max_image_turns, 1, what="an integer >= 1 or null")
-        _int("shard_size", self.shard_size, 1)
+            check_int("max_image_turns", self.max_image_turns, 1, allowed="an integer >= 1 or null")
+        check_int("shard_size", self.shard_size, 1)
         if self.image_format not in IMAGE_FORMATS:
             raise ConfigError(f"image_format: expected one of {list(IMAGE_FORMATS)}, got {self.image_format!r}")
-        _int("workers", self.workers, 1)
+        check_int("workers", self.workers, 1)
         for name in ("tasks", "task_config"):
             path = getattr(self.env, name)
             if path is not None and not os.path.exists(path):

@@ -17,7 +17,61 @@ import yaml
 
 from gizmo_gym.errors import ConfigError
 
-__all__ = ["ConfigError", "from_dict", "load_config", "to_dict"]
+__all__ = ["ConfigError", "check_int", "check_real", "is_int", "is_real", "from_dict", "load_config", "to_dict"]
+
+
+def is_int(v) -> bool:
+    import numpy as np
+
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def is_real(v) -> bool:
+    import numpy as np
+
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)) \
+        and bool(np.isfinite(v))
+
+
+def check_int(name: str, v, lo: int, hi: int | None = None, *, error=ConfigError, allowed: str | None = None) -> int:
+    """``v`` as an ``int`` if it is an integer (Python or NumPy, not a bool) in ``[lo, hi]``; else raise ``error``
+    ``"<name>: expected an integer from <lo> to <hi>, got <v>"`` (``hi`` None: no upper bound; ``allowed``
+    replaces the "an integer ..." part). The one range check of every config and option.
+
+    Example:
+        >>> check_int("env.num_views", 2, 1, 4)
+        2
+        >>> check_int("workers", 0, 1)
+        Traceback (most recent call last):
+        ...
+        gizmo_gym.errors.ConfigError: workers: expected an integer >= 1, got 0
+    """
+    if not (is_int(v) and lo <= v and (hi is None or v <= hi)):
+        want = allowed or (f"an integer >= {lo}" if hi is None else f"an integer from {lo} to {hi}")
+        raise error(f"{name}: expected {want}, got {v!r}")
+    return int(v)
+
+
+def check_real(name: str, v, lo: float, hi: float | None = None, *, lo_open: bool = False, hi_open: bool = False,
+               error=ConfigError) -> float:
+    """``v`` as a ``float`` if it is a finite number (not a bool) in the interval from ``lo`` to ``hi``
+    (``lo_open`` / ``hi_open``: that end excluded; ``hi`` None: no upper bound); else raise ``error`` naming
+    ``name`` and the interval.
+
+    Example:
+        >>> check_real("inject_prob", float("nan"), 0.0, 1.0)
+        Traceback (most recent call last):
+        ...
+        gizmo_gym.errors.ConfigError: inject_prob: expected a finite number in [0.0, 1.0], got nan
+    """
+    ok = is_real(v) and (v > lo if lo_open else v >= lo) and (hi is None or (v < hi if hi_open else v <= hi))
+    if not ok:
+        if hi is None:
+            want = f"a finite number {'>' if lo_open else '>='} {lo}"
+        else:
+            want = f"a finite number in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+        raise error(f"{name}: expected {want}, got {v!r}")
+    return float(v)
 
 
 def _coerce(name: str, tp, value, base=None):

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from gizmo_gym.config import check_int
 from gizmo_gym.errors import ConfigError
 
 __all__ = ["ENV_ID", "EnvConfig", "INVALID_POLICIES", "make_env"]
@@ -40,12 +41,7 @@ ASSET_POINTS_RANGE = (16, 1_000_000)
 
 
 def _int(name: str, value, lo: int, hi: int | None = None) -> int:
-    """``value`` as an ``int`` in ``[lo, hi]`` (a Python or NumPy integer, not a bool, not a float)."""
-    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool) and lo <= value and (hi is None or value <= hi)
-    if not ok:
-        allowed = f"an integer from {lo} to {hi}" if hi is not None else f"an integer >= {lo}"
-        raise ConfigError(f"env.{name}: expected {allowed}, got {value!r}")
-    return int(value)
+    return check_int(f"env.{name}", value, lo, hi)
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,8 @@ import numpy as np
 
 from gizmo_gym.errors import ConfigError
 from gizmo_gym.tasks.capture import DepthNoise, intrinsics, orbit_trajectory
-from gizmo_gym.tasks.generate import check_depth_noise, check_int, check_real
+from gizmo_gym.config import check_int, check_real
+from gizmo_gym.tasks.generate import check_depth_noise
 from gizmo_gym.tasks.meshes import ycb_category, ycb_display_name, ycb_names
 from gizmo_gym.tasks.scenes import FAMILIES, SceneLayout, build_layout
 from gizmo_gym.tasks.simulate import simulate_capture

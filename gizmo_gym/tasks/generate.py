@@ -25,7 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gizmo_gym.config import from_dict, load_config
+from gizmo_gym.config import from_dict, is_int, is_real, load_config
+from gizmo_gym.config import check_int as _check_int
+from gizmo_gym.config import check_real as _check_real
 from gizmo_gym.errors import ConfigError, TaskError
 from gizmo_gym.pose import PoseState
 from gizmo_gym.tasks.capture import DepthNoise, backproject, box_of_mask, intrinsics, orbit_trajectory, project_points
@@ -55,33 +57,15 @@ class TaskConfigError(TaskError, ConfigError):
     ``TaskError`` (what task generation raised before), so ``except`` of either catches it."""
 
 
-def _is_int(v) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
-def _is_real(v) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)) and bool(np.isfinite(v))
-
-
 def check_int(name: str, v, lo: int, hi: int | None = None, error=None) -> None:
-    """Raise ``error`` (default ``TaskConfigError``) ``"<name>: expected an integer from <lo> to <hi>, got <v>"``
-    unless ``v`` is an integer (not a bool) with ``lo <= v <= hi`` (``hi`` None: no upper bound)."""
-    if not (_is_int(v) and lo <= v and (hi is None or v <= hi)):
-        want = f"an integer >= {lo}" if hi is None else f"an integer from {lo} to {hi}"
-        raise (error or TaskConfigError)(f"{name}: expected {want}, got {v!r}")
+    """``gizmo_gym.config.check_int`` raising ``TaskConfigError`` unless ``error`` is given."""
+    _check_int(name, v, lo, hi, error=error or TaskConfigError)
 
 
 def check_real(name: str, v, lo: float, hi: float | None = None, *, lo_open: bool = False, hi_open: bool = False,
-                error=None) -> None:
-    """Raise ``error`` (default ``TaskConfigError``) naming ``name`` and the interval unless ``v`` is a finite number
-    (not a bool) in it (``lo_open`` / ``hi_open``: that end excluded; ``hi`` None: no upper bound)."""
-    ok = _is_real(v) and (v > lo if lo_open else v >= lo) and (hi is None or (v < hi if hi_open else v <= hi))
-    if not ok:
-        if hi is None:
-            want = f"a finite number {'>' if lo_open else '>='} {lo}"
-        else:
-            want = f"a finite number in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
-        raise (error or TaskConfigError)(f"{name}: expected {want}, got {v!r}")
+               error=None) -> None:
+    """``gizmo_gym.config.check_real`` raising ``TaskConfigError`` unless ``error`` is given."""
+    _check_real(name, v, lo, hi, lo_open=lo_open, hi_open=hi_open, error=error or TaskConfigError)
 
 
 def check_depth_noise(noise: DepthNoise, prefix: str = "depth_noise.", error=None) -> None:
@@ -91,7 +75,7 @@ def check_depth_noise(noise: DepthNoise, prefix: str = "depth_noise.", error=Non
         raise (error or TaskConfigError)(f"{prefix.rstrip('.')}: expected a DepthNoise, got {type(noise).__name__}")
     n, kw = noise, {"error": error}
     check_real(prefix + "min_range_m", n.min_range_m, 0.0, **kw)
-    check_real(prefix + "max_range_m", n.max_range_m, n.min_range_m if _is_real(n.min_range_m) else 0.0, lo_open=True, **kw)
+    check_real(prefix + "max_range_m", n.max_range_m, n.min_range_m if is_real(n.min_range_m) else 0.0, lo_open=True, **kw)
     check_real(prefix + "edge_rel_jump", n.edge_rel_jump, 0.0, lo_open=True, **kw)
     check_int(prefix + "edge_dilate_px", n.edge_dilate_px, 0, 64, **kw)
     check_real(prefix + "grazing_start_deg", n.grazing_start_deg, 0.0, 90.0, hi_open=True, **kw)
@@ -199,7 +183,7 @@ class TaskGenConfig:
         if not self.families or bad:
             raise TaskConfigError(f"families: expected a non-empty subset of {list(FAMILIES)}, got {list(self.families)}")
         ops = self.objects_per_scene
-        if len(ops) != 2 or not all(_is_int(x) for x in ops) or not 1 <= ops[0] <= ops[1] <= 30:
+        if len(ops) != 2 or not all(is_int(x) for x in ops) or not 1 <= ops[0] <= ops[1] <= 30:
             raise TaskConfigError(f"objects_per_scene: expected [min, max] integers with 1 <= min <= max <= 30, got {list(ops)}")
         check_int("targets_per_scene", self.targets_per_scene, 1, 64)
         check_real("near_duplicate_prob", self.near_duplicate_prob, 0.0, 1.0)
@@ -228,7 +212,7 @@ class TaskGenConfig:
         if not self.mismatches or bad:
             raise TaskConfigError(f"mismatches: expected a non-empty subset of {list(MISMATCHES)}, got {list(self.mismatches)}")
         lv = self.mismatch_level
-        if len(lv) != 2 or not all(_is_real(x) for x in lv) or not 0 <= lv[0] <= lv[1] <= 1:
+        if len(lv) != 2 or not all(is_real(x) for x in lv) or not 0 <= lv[0] <= lv[1] <= 1:
             raise TaskConfigError(f"mismatch_level: expected [min, max] with 0 <= min <= max <= 1, got {list(lv)}")
         check_int("scene_cache_size", self.scene_cache_size, 1)
 

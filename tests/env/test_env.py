@@ -133,7 +133,8 @@ def test_package_offers_env_config_and_make_env_on_first_use():
             "print(loaded, EnvConfig is m.EnvConfig, make_env is m.make_env, {'EnvConfig', 'make_env'} <= set(dir(gizmo_gym)), "
             "'env' in dir(gizmo_gym), sorted(k for k in sys.modules if k.startswith('gizmo_gym')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert out == ["False", "True", "True", "True", "False", "['gizmo_gym',", "'gizmo_gym.env_config',", "'gizmo_gym.errors']"]
+    assert out == ["False", "True", "True", "True", "False", "['gizmo_gym',", "'gizmo_gym.config',", "'gizmo_gym.env_config',",
+                   "'gizmo_gym.errors']"]
 
 
 def test_check_env(tasks):
