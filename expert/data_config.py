@@ -87,7 +87,7 @@ class DataConfig:
         Raises:
             ConfigError: naming the field and what is allowed.
         """
-        from gizmo_gym.tasks.initializers import INITIALIZERS
+        from gizmo_gym.tasks.initializers import ALL_INITIALIZERS
 
         if not isinstance(self.env, EnvConfig):
             raise ConfigError(f"env: expected an EnvConfig, got {type(self.env).__name__}")
@@ -98,8 +98,8 @@ class DataConfig:
         if self.env.exclude_symmetric:
             raise ConfigError("env.exclude_symmetric: must be false for expert data (conversation i always gets task i)")
         inits = self.initializers
-        if not isinstance(inits, (list, tuple)) or not inits or any(i not in INITIALIZERS for i in inits):
-            raise ConfigError(f"initializers: expected a non-empty list of {list(INITIALIZERS)}, got {_show(inits)}")
+        if not isinstance(inits, (list, tuple)) or not inits or any(i not in ALL_INITIALIZERS for i in inits):
+            raise ConfigError(f"initializers: expected a non-empty list of {list(ALL_INITIALIZERS)}, got {_show(inits)}")
         check_int("num", self.num, 0)
         check_int("seed", self.seed, 0, SEED_MAX)
         if not isinstance(self.inject, bool):

@@ -32,7 +32,7 @@ from gizmo_gym.errors import ConfigError, TaskError
 from gizmo_gym.pose import PoseState
 from gizmo_gym.tasks.capture import DepthNoise, backproject, box_of_mask, intrinsics, orbit_trajectory, project_points
 from gizmo_gym.tasks.format import MAX_TASK_ID_CHARS, Frame, Task, task_id_problem
-from gizmo_gym.tasks.initializers import INITIALIZERS, InitializerConfig, make_initial_pose, observed_target_points  # noqa: F401 (re-exported)
+from gizmo_gym.tasks.initializers import ALL_INITIALIZERS, INITIALIZERS, YAW_AXES, InitializerConfig, make_initial_pose, observed_target_points  # noqa: F401 (re-exported)
 from gizmo_gym.tasks.meshes import COLOR_NAMES, YCB_LICENSE, procedural_colors, sample_surface, ycb_category, ycb_display_name, ycb_symmetry
 from gizmo_gym.tasks.mismatch import MISMATCHES, make_asset, seen_in_canonical
 from gizmo_gym.tasks.scenes import FAMILIES, PlacedObject, SceneLayout, build_layout, default_object_pool
@@ -102,6 +102,9 @@ def _check_initializer_config(c: InitializerConfig) -> None:
         check_real(p + k, getattr(c, k), 0.0, 5.0)
     check_real(p + "any6d_pct", c.any6d_pct, 0.0, 50.0, hi_open=True)
     check_int(p + "any6d_min_points", c.any6d_min_points, 1)
+    check_real(p + "yaw_deg", c.yaw_deg, 1.0, 180.0)
+    if c.yaw_axis not in YAW_AXES:
+        raise TaskConfigError(f"{p}yaw_axis: expected one of {list(YAW_AXES)}, got {c.yaw_axis!r}")
 
 
 @dataclass
@@ -129,7 +132,8 @@ class TaskGenConfig:
         voxel_m: voxel size of the fusion (m, > 0).
         object_samples: surface samples of the true object stored in ``Task.object_points`` (>= 16).
         depth_noise: parameters of the depth-noise model (``capture.DepthNoise``).
-        initializer: initial-pose distribution, one of ``INITIALIZERS``.
+        initializer: initial-pose distribution, one of ``ALL_INITIALIZERS`` (the paper's four, or the
+            diagnostic ``yaw``).
         initializer_config: its ranges (``initializers.InitializerConfig``).
         mismatches: asset mismatch kinds drawn uniformly per task (``mismatch.MISMATCHES``).
         mismatch_level: inclusive range of the mismatch level, drawn uniformly per task (0 <= min <= max <= 1).
@@ -205,8 +209,8 @@ class TaskGenConfig:
         check_real("voxel_m", self.voxel_m, 0.0, lo_open=True)
         check_int("object_samples", self.object_samples, 16)
         check_depth_noise(self.depth_noise)
-        if self.initializer not in INITIALIZERS:
-            raise TaskConfigError(f"initializer: expected one of {list(INITIALIZERS)}, got {self.initializer!r}")
+        if self.initializer not in ALL_INITIALIZERS:
+            raise TaskConfigError(f"initializer: expected one of {list(ALL_INITIALIZERS)}, got {self.initializer!r}")
         _check_initializer_config(self.initializer_config)
         bad = [m for m in self.mismatches if m not in MISMATCHES]
         if not self.mismatches or bad:

@@ -16,6 +16,13 @@
 - ``sam3d``: small local residuals: rotation by ``|N(0, sam3d_rot_deg)|`` about a random axis, centre
   ``N(0, sam3d_trans_rel)`` of the size per local axis, log-size ``N(0, sam3d_log_scale)`` per axis.
 
+One diagnostic distribution, not in the paper (``DIAGNOSTIC_INITIALIZERS``):
+
+- ``yaw``: the target turned about its own local ``yaw_axis`` by exactly ``+yaw_deg`` or ``-yaw_deg`` (sign
+  uniform), centre and size exact: ``R0 = R* Rot(axis, ±yaw_deg)``. The one right edit is
+  ``rotate <axis> = ∓yaw_deg``; its sign is visible only in the images, so a policy that ignores them gets it
+  right half the time (the skill task family of ``configs/tasks/skill.yaml``, docs/training.md).
+
 Every result is clipped into the pose bounds of ``gizmo_gym.pose`` (sizes in ``[SIZE_MIN_M, SIZE_MAX_M]``).
 """
 
@@ -29,10 +36,15 @@ from gizmo_gym.config import from_dict
 from gizmo_gym.errors import ConfigError, TaskError
 from gizmo_gym.pose import AXIS_PERMUTATIONS, SIZE_MAX_M, SIZE_MIN_M, PoseState, axis_angle_matrix, orthonormalize, permutation_matrix  # noqa: F401 (re-exported)
 
-__all__ = ["INITIALIZERS", "InitializerConfig", "make_initial_pose", "random_rotation", "axis_angle_matrix"]
+__all__ = ["INITIALIZERS", "DIAGNOSTIC_INITIALIZERS", "ALL_INITIALIZERS", "InitializerConfig", "make_initial_pose", "random_rotation", "axis_angle_matrix"]
 
 #: Names accepted by ``make_initial_pose``.
 INITIALIZERS: tuple[str, ...] = ("random", "boxer", "any6d", "sam3d")
+#: Diagnostic distributions (not in the paper; never part of the paper's mixes and statistics).
+DIAGNOSTIC_INITIALIZERS: tuple[str, ...] = ("yaw",)
+#: Every name ``make_initial_pose`` accepts.
+ALL_INITIALIZERS: tuple[str, ...] = INITIALIZERS + DIAGNOSTIC_INITIALIZERS
+YAW_AXES = ("x", "y", "z")
 
 
 @dataclass
@@ -51,6 +63,8 @@ class InitializerConfig:
         sam3d_rot_deg: ``sam3d``: std of the rotation angle (degrees).
         sam3d_trans_rel: ``sam3d``: std of the centre offset per local axis, in units of the target size.
         sam3d_log_scale: ``sam3d``: std of the per-axis log-size residual.
+        yaw_deg: ``yaw``: the rotation angle (degrees, 1 to 180).
+        yaw_axis: ``yaw``: the local axis turned about (``x``, ``y`` or ``z``).
     """
 
     random_rot_deg: float = 180.0
@@ -64,6 +78,8 @@ class InitializerConfig:
     sam3d_rot_deg: float = 6.0
     sam3d_trans_rel: float = 0.05
     sam3d_log_scale: float = 0.05
+    yaw_deg: float = 45.0
+    yaw_axis: str = "z"
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "InitializerConfig":
@@ -100,7 +116,7 @@ def make_initial_pose(name: str, target: PoseState, rng: np.random.Generator, *,
     """Draw ``x0`` from the initializer ``name``.
 
     Args:
-        name: one of ``INITIALIZERS``.
+        name: one of ``ALL_INITIALIZERS``.
         target: the hidden target ``x*`` (unused by ``any6d``).
         rng: the random generator (the only source of randomness).
         observed_points: (N, 3) world points of the target seen in the main view (depth inside the mask);
@@ -150,7 +166,11 @@ def make_initial_pose(name: str, target: PoseState, rng: np.random.Generator, *,
         dp = rng.normal(0, cfg.sam3d_trans_rel, 3) * s
         ds = np.exp(rng.normal(0, cfg.sam3d_log_scale, 3))
         return _pose(p + r @ dp, r @ q, s * ds)
-    raise TaskError(f"initializer: unknown name {name!r}; expected one of {list(INITIALIZERS)}")
+    if name == "yaw":
+        axis = np.eye(3)[YAW_AXES.index(cfg.yaw_axis)]
+        sign = 1.0 if rng.integers(2) else -1.0
+        return _pose(p, r @ axis_angle_matrix(axis, sign * np.deg2rad(cfg.yaw_deg)), s)
+    raise TaskError(f"initializer: unknown name {name!r}; expected one of {list(ALL_INITIALIZERS)}")
 
 
 def observed_target_points(task, frame_index: int = 0) -> np.ndarray:
