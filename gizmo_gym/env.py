@@ -32,7 +32,6 @@ __all__ = ["GizmoPlacementEnv", "TEXT_CHARSET", "MAX_PROMPT_CHARS", "RESET_OPTIO
 #: ``<``, ``{`` and ``"``). Any Python string is accepted by ``step``; this only describes the space.
 TEXT_CHARSET = "".join(sorted(set(string.printable)))
 MAX_PROMPT_CHARS = 4096
-ORTHO_AXES = ("x", "y", "z")
 #: The keys ``reset(options=...)`` accepts.
 RESET_OPTIONS = ("task",)
 
@@ -74,7 +73,14 @@ class GizmoPlacementEnv(gym.Env):
         max_turns: turn budget (the paper's 12); the episode is truncated after it.
         num_views: main views (1-4): capture RGB paired with an overlay render from the same camera.
         aux_views: auxiliary overlay views from further capture frames.
-        ortho: add orthographic overlays along the local x, y, z axes.
+        ortho: add the orthographic overlays of ``ortho_axes``.
+        ortho_axes: the orthographic views, signed or unsigned local axes (``("x", "y", "z")``, ``["-z"]``).
+        overlay_asset: draw the asset in the overlay renders (False: cloud, box and gizmo only, no occlusion
+            cue); the ``permute_axis`` asset views keep it.
+        overlay_gizmo: draw the gizmo arrows and letters in the overlay renders (the box stays).
+        captions: draw each image's caption into it (``info["captions"]`` and the prompt have them anyway).
+        cloud: ``"scene"`` (the fused scene cloud) or ``"target"`` (the target's observed points only: valid
+            depth inside each frame's mask, back-projected, with the frame's colours).
         image_size: every image is ``image_size x image_size`` RGB.
         invalid_action: ``"terminate"`` (the episode ends) or ``"reject"`` (state unchanged, the reason
             appears in the next prompt, the turn counts, the episode goes on). Either way the episode's
@@ -88,7 +94,8 @@ class GizmoPlacementEnv(gym.Env):
 
     Raises:
         ConfigError: an option outside its range (checked by ``EnvConfig.validate``).
-        TaskError: an empty task source, or a task file that does not load.
+        TaskError: an empty task source, or a task file that does not load; with ``cloud="target"``, a task
+            none of whose frames has a mask (raised when its renderer is built, i.e. by ``reset``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
@@ -102,6 +109,11 @@ class GizmoPlacementEnv(gym.Env):
         num_views: int = 1,
         aux_views: int = 0,
         ortho: bool = True,
+        ortho_axes: Sequence[str] = ("x", "y", "z"),
+        overlay_asset: bool = True,
+        overlay_gizmo: bool = True,
+        captions: bool = True,
+        cloud: str = "scene",
         image_size: int = 448,
         invalid_action: str = "terminate",
         exclude_symmetric: bool = False,
@@ -111,18 +123,24 @@ class GizmoPlacementEnv(gym.Env):
         from gizmo_gym import tasks as T  # imported here: task generation pulls in trimesh and the meshes
 
         # one validation layer: the options of EnvConfig (in-memory task sources are checked below)
-        EnvConfig(
+        config = EnvConfig(
             initializer=initializer, max_turns=_plain(max_turns), num_views=_plain(num_views),
-            aux_views=_plain(aux_views), ortho=_plain(ortho), image_size=_plain(image_size),
-            invalid_action=invalid_action, exclude_symmetric=_plain(exclude_symmetric),
-            asset_points=_plain(asset_points),
+            aux_views=_plain(aux_views), ortho=_plain(ortho), ortho_axes=ortho_axes,
+            overlay_asset=_plain(overlay_asset), overlay_gizmo=_plain(overlay_gizmo), captions=_plain(captions),
+            cloud=cloud, image_size=_plain(image_size), invalid_action=invalid_action,
+            exclude_symmetric=_plain(exclude_symmetric), asset_points=_plain(asset_points),
         ).validate()
         if render_mode not in (None, "rgb_array"):
             raise ConfigError(f"render_mode: expected None or 'rgb_array', got {render_mode!r}")
         self.max_turns = int(max_turns)
         self.num_views = int(num_views)
         self.aux_views = int(aux_views)
-        self.ortho_axes = ORTHO_AXES if ortho else ()
+        #: The orthographic views shown, in signed form (``("+x", "+y", "+z")``); empty when ``ortho`` is off.
+        self.ortho_axes = config.signed_ortho_axes() if ortho else ()
+        self.overlay_asset = bool(overlay_asset)
+        self.overlay_gizmo = bool(overlay_gizmo)
+        self.captions = bool(captions)
+        self.cloud = cloud
         self.image_size = int(image_size)
         self.invalid_action = invalid_action
         self.exclude_symmetric = bool(exclude_symmetric)
@@ -281,15 +299,21 @@ class GizmoPlacementEnv(gym.Env):
         self._box2d = None if f0 is None or f0.box2d is None else _box_in_input_image(f0, self.image_size)
 
     def _ensure_renderer(self):
-        """The renderer of the current task, built on first use (after ``reset``, ``close`` or unpickling)."""
+        """The renderer of the current task, built on first use (after ``reset``, ``close`` or unpickling).
+
+        Raises:
+            TaskError: ``cloud="target"`` and no frame of the task has a mask.
+        """
         if self._renderer is None:
             from gizmo_gym.render import ObservationRenderer
 
             task = self.task
+            points, colors = (task.scene_points, task.scene_colors) if self.cloud == "scene" else _target_cloud(task)
             frames = [(f.rgb, f.K, f.cam_to_world) for f in task.frames[: self.num_views + self.aux_views]]
             self._renderer = ObservationRenderer(
-                task.scene_points, task.scene_colors, task.asset_vertices, task.asset_faces, task.asset_colors,
-                frames, image_size=self.image_size,
+                points, colors, task.asset_vertices, task.asset_faces, task.asset_colors,
+                frames, image_size=self.image_size, draw_asset=self.overlay_asset, draw_gizmo=self.overlay_gizmo,
+                draw_captions=self.captions,
             )
         return self._renderer
 
@@ -435,7 +459,7 @@ class GizmoPlacementEnv(gym.Env):
         return obs
 
     def render(self):
-        """The current observation's images as one composite (rows of four, captions drawn in).
+        """The current observation's images as one composite (rows of four, as the observation shows them).
 
         Returns:
             A ``(rows * image_size, min(4, n) * image_size, 3)`` uint8 array of the ``n`` images of the last
@@ -446,7 +470,7 @@ class GizmoPlacementEnv(gym.Env):
             return None
         from gizmo_gym.render.tiling import tile_images
 
-        imgs = self._last_obs["images"][: len(self._last_captions)]  # captions are drawn in by the renderer
+        imgs = self._last_obs["images"][: len(self._last_captions)]  # captions drawn in by the renderer, unless off
         return tile_images(imgs, per_row=4, fill=32)
 
     def close(self) -> None:
@@ -462,6 +486,29 @@ class GizmoPlacementEnv(gym.Env):
     def state(self) -> PoseState:
         """The current pose (read-only; change it only through ``step``)."""
         return self._ep.state
+
+
+def _target_cloud(task) -> tuple[np.ndarray, np.ndarray]:
+    """The target's observed points and their colours: in every frame of ``task`` that has a mask, the valid
+    depth inside it back-projected (``gizmo_gym.tasks.capture.backproject``), coloured by that frame's rgb.
+
+    Only the capture and its segmentation are used, never the target pose or ``object_points``.
+
+    Raises:
+        TaskError: no frame of ``task`` has a mask.
+    """
+    from gizmo_gym.tasks.capture import backproject
+
+    points, colors = [], []
+    for f in task.frames:
+        if f.mask is not None:
+            p, idx = backproject(f.depth, f.K, f.cam_to_world, f.mask)
+            points.append(p.astype(np.float32))
+            colors.append(f.rgb.reshape(-1, 3)[idx])
+    if not points:
+        raise TaskError(f"task {task.task_id!r}: env.cloud='target' needs the target's mask in at least one frame; "
+                        "this task has none (use env.cloud='scene')")
+    return np.concatenate(points), np.concatenate(colors)
 
 
 def _box_in_input_image(frame, size: int) -> list[int]:

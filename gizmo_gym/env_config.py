@@ -26,10 +26,12 @@ import numpy as np
 from gizmo_gym.config import check_int
 from gizmo_gym.errors import ConfigError
 
-__all__ = ["ENV_ID", "EnvConfig", "INVALID_POLICIES", "make_env"]
+__all__ = ["CLOUDS", "ENV_ID", "EnvConfig", "INVALID_POLICIES", "make_env"]
 
 ENV_ID = "GizmoPlacement-v0"
 INVALID_POLICIES = ("terminate", "reject")
+CLOUDS = ("scene", "target")
+"""Point clouds the overlays can show: the fused scene, or only the target's own observed points."""
 MAX_VIEWS = 4
 """Main views: the paper shows at most four capture frames."""
 MAX_AUX_VIEWS = 8
@@ -66,7 +68,25 @@ class EnvConfig:
     aux_views: int = 0
     """Auxiliary overlay views from further capture frames (0-8)."""
     ortho: bool = True
-    """Add orthographic overlays along the asset's local x, y, z axes."""
+    """Add the orthographic overlays of ``ortho_axes``."""
+    ortho_axes: tuple[str, ...] = ("x", "y", "z")
+    """The orthographic overlay views shown when ``ortho`` is true, in order: local axes, signed or not
+    (``"x"`` is ``"+x"``: the view from the box's +x side; ``"-z"`` the view from below). Non-empty, no axis
+    twice (``"z"`` and ``"+z"`` are the same). YAML: a list; stored as a tuple."""
+    overlay_asset: bool = True
+    """Draw the asset in the overlay renders (main, aux and orthographic). False: they show the cloud, the
+    yellow box and the gizmo only, so no asset surface and no occlusion cue. The ``permute_axis`` asset
+    views keep the asset."""
+    overlay_gizmo: bool = True
+    """Draw the gizmo (arrows and letters) in the overlay renders; the box wireframe stays either way. The
+    ``permute_axis`` asset views keep it."""
+    captions: bool = True
+    """Draw each image's caption into its top-left corner. The captions are in ``info["captions"]`` and in
+    the prompt either way."""
+    cloud: str = "scene"
+    """The point cloud of the overlays: ``scene`` (the fused scene cloud) or ``target`` (only the target's
+    observed points: the valid depth inside the mask of every capture frame that has one, back-projected,
+    with that frame's colours; a task without any mask raises ``TaskError``)."""
     image_size: int = 448
     """Side of every image in pixels (32-2048)."""
     invalid_action: str = "terminate"
@@ -76,6 +96,11 @@ class EnvConfig:
     """Skip tasks with a symmetry annotation (the paper's RL setting)."""
     asset_points: int = 2048
     """Surface samples of the asset used for ADD-SB (16 to 1e6)."""
+
+    def __post_init__(self):
+        # a YAML / Python list of axes is kept as a tuple: the config stays hashable and compares by value
+        if isinstance(self.ortho_axes, list):
+            object.__setattr__(self, "ortho_axes", tuple(self.ortho_axes))
 
     def validate(self) -> "EnvConfig":
         """Check every field; return ``self``.
@@ -96,12 +121,38 @@ class EnvConfig:
         _int("aux_views", self.aux_views, 0, MAX_AUX_VIEWS)
         _int("image_size", self.image_size, *IMAGE_SIZE_RANGE)
         _int("asset_points", self.asset_points, *ASSET_POINTS_RANGE)
-        for name in ("ortho", "exclude_symmetric"):
+        for name in ("ortho", "exclude_symmetric", "overlay_asset", "overlay_gizmo", "captions"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ConfigError(f"env.{name}: expected true or false, got {getattr(self, name)!r}")
         if self.invalid_action not in INVALID_POLICIES:
             raise ConfigError(f"env.invalid_action: expected one of {list(INVALID_POLICIES)}, got {self.invalid_action!r}")
+        self.signed_ortho_axes()
+        if self.cloud not in CLOUDS:
+            raise ConfigError(f"env.cloud: expected one of {list(CLOUDS)}, got {self.cloud!r}")
         return self
+
+    def signed_ortho_axes(self) -> tuple[str, ...]:
+        """``ortho_axes`` in signed form (``("+x", "-z")``), checked.
+
+        Raises:
+            ConfigError: not a non-empty list of distinct axes from x, y, z, +x, -x, +y, -y, +z, -z.
+        """
+        from gizmo_gym.errors import RenderError
+        from gizmo_gym.render.canonical import signed_axis
+
+        axes = self.ortho_axes
+        want = "a non-empty list of distinct axes from x, y, z, +x, -x, +y, -y, +z, -z"
+        if not isinstance(axes, (list, tuple)) or not axes or not all(isinstance(a, str) for a in axes):
+            raise ConfigError(f"env.ortho_axes: expected {want}, got {axes!r}")
+        try:
+            signed = tuple(signed_axis(a) for a in axes)
+        except RenderError:
+            raise ConfigError(f"env.ortho_axes: expected {want}, got {axes!r}") from None
+        for i, a in enumerate(signed):
+            if a in signed[:i]:
+                raise ConfigError(f"env.ortho_axes: {axes[signed.index(a)]!r} and {axes[i]!r} are the same view {a}; "
+                                  f"expected {want}, got {axes!r}")
+        return signed
 
     def replace(self, **changes) -> "EnvConfig":
         """A copy with ``changes`` applied (unknown names raise ``ConfigError``)."""

@@ -17,7 +17,8 @@ texel — and each step only resamples it:
 The G-buffer has at least two texels per output pixel along the larger visible axis (``canonical_resolution``),
 so a silhouette lands within a quarter pixel of where a direct GL render puts it. The point-cloud splat
 (CPU, see :mod:`~gizmo_gym.render.splat`), the occlusion cue and the GL-drawn box / gizmo overlay are then
-combined per pixel by one compiled kernel (:func:`composite_view`). On llvmpipe this replaces a
+combined per pixel by one compiled kernel (:func:`composite_view`); a view drawn without the asset
+composites an empty G-buffer (:meth:`CanonicalView.empty`), so only the cloud and the overlay remain. On llvmpipe this replaces a
 rasterisation of every asset triangle in every orthographic view (about 15 ms each for 20k triangles
 filling the view) by a resample of about 1 ms.
 """
@@ -156,6 +157,12 @@ class CanonicalView:
     @property
     def resolution(self) -> int:
         return self.color.shape[0]
+
+    @classmethod
+    def empty(cls, axis: str) -> "CanonicalView":
+        """A view of ``axis`` with no asset (one texel, alpha 0): the composite shows cloud and overlay only."""
+        return cls(signed_axis(axis), np.zeros((1, 1, 4), np.uint8), np.zeros((1, 1, 3), np.int16),
+                   np.zeros((1, 1), np.float32), CANONICAL_HALF_WIDTH)
 
     @classmethod
     def from_gbuffer(cls, axis: str, color: np.ndarray, geom: np.ndarray, dist: float) -> "CanonicalView":

@@ -9,7 +9,8 @@ tile count and the canonical G-buffer target — and draws with them:
 * :meth:`ObservationGL.bake_canonical`: the canonical G-buffer of one orthographic axis
   (:mod:`~gizmo_gym.render.canonical`).
 * :meth:`ObservationGL.draw_strip`: the tiles of one call side by side in one framebuffer — the cloud
-  layer, the asset with the occlusion cue, the box and the gizmo — read back once.
+  layer, the asset with the occlusion cue, the box and the gizmo (asset and gizmo only where the tile
+  draws them: ``Tile.draw_asset`` / ``draw_gizmo``) — read back once.
 
 Every object is bound to the context it was made on; :attr:`ObservationGL.generation` is the
 :func:`~gizmo_gym.render.context.context_generation` it belongs to.
@@ -240,8 +241,8 @@ class ObservationGL:
         """Draw ``tiles`` side by side and read them back.
 
         Tile ``i`` (its ``occlusion`` set) goes to columns ``i * S ..``: with ``layers[i]`` (a
-        :class:`CloudLayer` or None) under the asset, or — a ``composite`` tile — the box and gizmo alone
-        on a transparent tile, for the CPU composite.
+        :class:`CloudLayer` or None) under the asset (unless ``draw_asset`` is off), or — a ``composite``
+        tile — the box and gizmo alone on a transparent tile, for the CPU composite.
 
         Args:
             background: (3,) float RGB in [0, 1] of empty pixels.
@@ -290,7 +291,8 @@ class ObservationGL:
         self.ctx.cull_face = "back"
 
     def _draw_scene_tile(self, fbo, i: int, tile: Tile, layer: CloudLayer | None, model, cull_back_faces: bool) -> None:
-        """Tile ``i``: the cloud layer (or the background), then the asset tested against the layer."""
+        """Tile ``i``: the cloud layer (or the background), then — if ``tile.draw_asset`` — the asset tested
+        against the layer."""
         import moderngl
 
         ctx, S, mesh = self.ctx, self.size, program(self.mesh_program)
@@ -304,6 +306,9 @@ class ObservationGL:
                 ctx.disable(moderngl.DEPTH_TEST)
                 program("layer")["u_tile_origin"].value = (i * S, 0)
                 self.layer_vao.render(moderngl.TRIANGLES)
+        if not tile.draw_asset:
+            ctx.disable(moderngl.DEPTH_TEST)  # the state the asset pass leaves: the overlay goes on top
+            return
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.depth_func = "<"
         mv = tile.camera.world_to_cam @ model
@@ -320,11 +325,15 @@ class ObservationGL:
         ctx.disable(moderngl.DEPTH_TEST)
 
     def _draw_overlay(self, tile: Tile, state) -> list:
-        """The box wireframe and the gizmo over the current tile; returns the gizmo's letters."""
+        """The box wireframe and (if ``tile.draw_gizmo``) the gizmo over the current tile; returns the gizmo's
+        letters (none without the gizmo)."""
         import moderngl
 
         bv, bc = box_overlay(state, tile.camera)
-        gv, gc, labels = gizmo_overlay(state, tile.camera, tile.gizmo_len)
+        if tile.draw_gizmo:
+            gv, gc, labels = gizmo_overlay(state, tile.camera, tile.gizmo_len)
+        else:
+            gv, gc, labels = np.zeros((0, 2)), np.zeros((0, 3), np.float32), []
         data = np.hstack([np.vstack([bv, gv]), np.vstack([bc, gc])]).astype(np.float32)
         if len(data):
             raw = data.tobytes()

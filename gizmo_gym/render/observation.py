@@ -6,7 +6,8 @@ asset once. Each call of :meth:`ObservationRenderer.render_views` changes only p
 asset's model matrix, the camera of each orthographic view), renders every image of the observation
 as a tile of one framebuffer, and reads it back once.
 
-Images (every one exactly ``image_size x image_size`` uint8 RGB, caption drawn in the top-left corner):
+Images (every one exactly ``image_size x image_size`` uint8 RGB, caption drawn in the top-left corner
+unless ``draw_captions`` is off):
     * ``"main k: input"`` — capture frame ``k`` resized and letterboxed (aspect kept, centred, black bars).
     * ``"main k: render"`` / ``"aux k: render"`` — the overlay from capture camera ``k`` (its intrinsics
       scaled exactly like the letterboxed input, so both images of a pair align pixel for pixel):
@@ -21,6 +22,10 @@ Images (every one exactly ``image_size x image_size`` uint8 RGB, caption drawn i
     * ``"asset +x"`` … ``"asset -z"`` — ``permute_axis`` mode: the asset alone along the six signed
       local axes, with its gizmo.
 
+``draw_asset=False`` leaves the asset (and with it the occlusion cue) out of the overlay renders (main,
+aux, orthographic): they show the cloud, the box and the gizmo. ``draw_gizmo=False`` leaves the gizmo
+arrows and letters out of them (the box stays). The ``"asset ..."`` views draw both either way.
+
 Image "up" in the orthographic views: local +z for the ±x and ±y views, local +y for the ±z views
 (listed in ``ORTHO_UP``); the caption names the right and up axes.
 
@@ -33,7 +38,8 @@ Orthographic views on the CPU path: they look along the box's own axes, so the a
 canonical asset under an axis-aligned scaling. Its colour / normal / height G-buffer is rendered once per
 task and axis and resampled each step (:mod:`~gizmo_gym.render.canonical`), composited with the CPU
 splat of the cropped cloud, the occlusion cue and the GL-drawn box and gizmo; GL rasterises the asset
-only in the perspective views. On the ``"gl"`` path every view is drawn by GL.
+only in the perspective views. Without the asset an orthographic view composites an empty G-buffer (none
+is baked). On the ``"gl"`` path every view is drawn by GL.
 
 The finished images of the last rendered state are kept by caption: rendering the same state again
 (``switch_obs`` leaves it unchanged, so the main pair repeats) reuses them.
@@ -158,6 +164,11 @@ class ObservationRenderer:
         occlusion_color: (3,) uint8 colour of the occlusion layer.
         cull_back_faces: skip triangles facing away from the camera (about 2x faster on llvmpipe).
             Only correct for a closed, consistently outward-wound mesh; None = decide by checking that.
+        draw_asset: draw the asset (and the occlusion cue) in the overlay renders; the ``"asset ..."``
+            views of ``permute_axis`` mode always show it.
+        draw_gizmo: draw the gizmo arrows and letters in the overlay renders (the box always); the
+            ``"asset ..."`` views always show it.
+        draw_captions: draw each image's caption into it (``render_views`` returns the captions anyway).
 
     Raises:
         RenderError: for inconsistent shapes or no EGL context.
@@ -188,6 +199,9 @@ class ObservationRenderer:
         occlusion_slope_cap: float = 0.5,
         occlusion_color=(0, 255, 0),
         cull_back_faces: bool | None = None,
+        draw_asset: bool = True,
+        draw_gizmo: bool = True,
+        draw_captions: bool = True,
     ):
         pts, cols = _checked_cloud(scene_points, scene_colors)
         verts, faces = _checked_asset(asset_vertices, asset_faces, asset_vertex_colors)
@@ -230,6 +244,7 @@ class ObservationRenderer:
             raise RenderError("occlusion tolerances must be >= 0")
         self.ortho_margin, self.crop_margin = float(ortho_margin), float(crop_margin)
         self.cache_static_layers = bool(cache_static_layers)
+        self.draw_asset, self.draw_gizmo, self.draw_captions = bool(draw_asset), bool(draw_gizmo), bool(draw_captions)
         self._cloud_splat = cloud_splat
         self._bg_rgba = np.array(list(np.asarray(background, dtype=np.uint8)) + [255], dtype=np.uint8)
         self._gl: ObservationGL | None = None
@@ -293,6 +308,7 @@ class ObservationRenderer:
         tiles = plan_tiles(
             st, [(k, self.frames[k][0]) for k in main], [(k, self.frames[k][0]) for k in aux],
             [(a, self.ortho_camera(st, a)) for a in axes], asset_only=mode == "permute_axis", composite=gl.splat == "cpu",
+            draw_asset=self.draw_asset, draw_gizmo=self.draw_gizmo,
         )
         # tiles already rendered for exactly this state (same pose bytes) are reused as they are
         key = st.center.tobytes() + st.rotation.tobytes() + st.size.tobytes()
@@ -304,13 +320,14 @@ class ObservationRenderer:
             self._draw(gl, st, todo, done)
         for k in main:
             if k not in self._input_cache:
-                self._input_cache[k] = draw_caption(self.input_image(k), f"main {k}: input")
+                img = self.input_image(k)
+                self._input_cache[k] = draw_caption(img, f"main {k}: input") if self.draw_captions else img
         return assemble(main, tiles, self._input_cache, done)
 
     def _draw(self, gl: ObservationGL, st: PoseState, todo: list[Tile], done: dict) -> None:
         """Render ``todo`` (one GL strip, then the CPU composites) into ``done`` by caption."""
         layers, clouds = self._cloud_layers(gl, st, todo)
-        canon = {t.axis: self._canonical_view(gl, t.axis) for t in todo if t.composite}
+        canon = {t.axis: self._canonical_view(gl, t.axis) for t in todo if t.composite and t.draw_asset}
         for t in todo:
             t.occlusion = self.occlusion_tolerance(st, t.camera)
         o = self._options
@@ -319,7 +336,8 @@ class ObservationRenderer:
         occ_rgb = np.asarray(o["occ_color"][:3]) * 255.0
         for i, (t, cloud) in enumerate(zip(todo, clouds)):
             done[t.caption] = finish_tile(t, strip, i * self.image_size, labels[i], st, canonical=canon.get(t.axis),
-                                          cloud=cloud, background=self._bg_rgba[:3], occ_color=occ_rgb, occ_alpha=o["occ_color"][3])
+                                          cloud=cloud, background=self._bg_rgba[:3], occ_color=occ_rgb, occ_alpha=o["occ_color"][3],
+                                          caption=self.draw_captions)
 
     def _cloud_layers(self, gl: ObservationGL, st: PoseState, todo: list[Tile]) -> tuple[list, list]:
         """Per tile: its GL cloud layer (or None) and its CPU splat (composite tiles, or None).
