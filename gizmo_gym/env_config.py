@@ -142,7 +142,7 @@ class EnvConfig:
 
         axes = self.ortho_axes
         want = "a non-empty list of distinct axes from x, y, z, +x, -x, +y, -y, +z, -z"
-        if not isinstance(axes, (list, tuple)) or not axes or not all(isinstance(a, str) for a in axes):
+        if not isinstance(axes, (list, tuple)) or not axes:
             raise ConfigError(f"env.ortho_axes: expected {want}, got {axes!r}")
         try:
             signed = tuple(signed_axis(a) for a in axes)
