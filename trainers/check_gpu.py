@@ -131,8 +131,9 @@ def observation_timings(repeats: int, warmup: int = 2, seed: int = 0) -> dict:
 
     Returns:
         ``gl_ms``, ``cpu_ms`` (medians), ``ratio`` (cpu / gl: > 1 when the GL path is faster), ``images``,
-        ``image_size``, ``points``, ``repeats``, ``auto`` (what the env's ``cloud_splat="auto"`` picks here) and
-        ``mean_abs_diff`` (mean |gl - cpu| over every pixel of the last observation, 0-255).
+        ``image_size``, ``points``, ``repeats`` (timed calls per mode), ``warmup``, ``auto`` (what the env's
+        ``cloud_splat="auto"`` picks here) and ``mean_abs_diff`` (mean |gl - cpu| over every pixel of the last
+        observation, 0-255).
     """
     import numpy as np
 
@@ -166,7 +167,7 @@ def observation_timings(repeats: int, warmup: int = 2, seed: int = 0) -> dict:
         diff = float(np.mean([np.abs(a.astype(np.int16) - b.astype(np.int16)).mean()
                               for (_, a), (_, b) in zip(last["gl"], last["cpu"])]))
         return {"gl_ms": gl_ms, "cpu_ms": cpu_ms, "ratio": cpu_ms / gl_ms, "images": len(last["gl"]),
-                "image_size": core.image_size, "points": int(len(task.scene_points)), "repeats": repeats,
+                "image_size": core.image_size, "points": int(len(task.scene_points)), "repeats": len(times["gl"]),
                 "warmup": warmup, "auto": resolve_splat("auto", get_context()), "mean_abs_diff": diff}
     finally:
         for r in renderers.values():

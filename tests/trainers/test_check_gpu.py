@@ -64,7 +64,7 @@ def test_without_cuda_the_gl_parts_run_and_the_cuda_parts_skip(tmp_path, no_cuda
     assert code == 0 and summary["exit_code"] == 0
     assert _statuses(summary) == {"renderer": "PASS", "observation": "PASS", "sft": "SKIP", "grpo": "SKIP"}
     assert summary["renderer"] == info["GL_RENDERER"] and summary["cuda_device"] is None
-    assert f"[renderer] PASS" in out and repr(info["GL_RENDERER"]) in out
+    assert "[renderer] PASS" in out and repr(info["GL_RENDERER"]) in out
     assert ("WARNING: the GL renderer is" in out) == software
     assert "[sft] SKIP" in out and "no CUDA device: skipped one bf16 SFT step of the tiny model" in out
     assert "[grpo] SKIP" in out and "no CUDA device: skipped one bf16 GRPO iteration of the tiny model" in out
