@@ -132,20 +132,30 @@ class FullWeightsResume:
 
 
 def run_cli(argv: list[str] | None, *, prog: str, description: str, config_cls, train):
-    """The command line of a trainer: ``--config YAML [--set key=value ...]``, then ``train(config)``.
+    """The command line of a trainer: ``--config YAML [--set key=value ...] [--plan]``, then ``train(config)``.
 
-    A user error (a bad config, override or value: :class:`ConfigError`) is one line on stderr and exit 2, not
-    a traceback.
+    ``--plan`` prints the context budget of the run's worst-case episode (:func:`trainers.budget.plan_text`:
+    tokens and images per turn, the totals against the limits, an activation-memory estimate) and returns
+    without training or loading weights. A user error (a bad config, override or value: :class:`ConfigError`)
+    is one line on stderr and exit 2, not a traceback.
     """
     import argparse
 
-    ap = argparse.ArgumentParser(prog=prog, description=description)
+    ap = argparse.ArgumentParser(prog=prog, description=description,  # a one-line usage above each error
+                                 usage=f"{prog} [-h] --config CONFIG [--set KEY=VALUE ...] [--plan]")
     ap.add_argument("--config", required=True, help=f"YAML file with {config_cls.__name__} fields")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="override top-level fields, YAML-typed (e.g. --set max_steps=10 output_dir=/tmp/x)")
+    ap.add_argument("--plan", action="store_true",
+                    help="print the worst-case episode's tokens per turn against the limits, then exit (no training)")
     args = ap.parse_args(argv)
     try:
         cfg = apply_overrides(load_config(args.config, config_cls), args.set)
+        if args.plan:
+            from trainers.budget import plan_text
+
+            print(plan_text(cfg))
+            return None
         return train(cfg)
     except ConfigError as e:
         ap.error(str(e))

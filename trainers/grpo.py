@@ -93,6 +93,8 @@ def _mean(values: list[float]) -> float:
 
 def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> dict:
     """Run GRPO end to end; returns the summary written to ``output_dir/metrics.json``."""
+    from trainers.budget import check_run  # refuses a run whose worst-case episode exceeds max_completion_length
+    check_run(cfg, processor=processor, env_factory=env_factory)
     t0 = time.perf_counter()
     set_torch_threads(cfg.torch_threads)
     if model is None and cfg.init_sft_config and not Path(cfg.model).exists():

@@ -179,6 +179,8 @@ def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
 
     The model and processor are saved to ``output_dir/final`` and the summary to ``output_dir/metrics.json``.
     """
+    from trainers.budget import check_run  # refuses a run whose worst-case episode exceeds max_length / the context
+    check_run(cfg, train_dataset=train_dataset)
     t0 = time.perf_counter()
     set_torch_threads(cfg.torch_threads)
     if train_dataset is None and cfg.scripted_warmup is not None and not Path(cfg.dataset).exists():
