@@ -211,10 +211,9 @@ def model_facts(model: str, processor=None) -> ModelFacts | None:
 # ------------------------------------------------------------------------------------------------ conversation
 def turn_captions(env: EnvConfig, mode: str = "default") -> list[str]:
     """The captions of one observation's images, in the env's order (``gizmo_gym.render`` writes them): each main
-    frame's input and render, the aux renders, then the orthographic views (``default``) or the six asset views
+    frame's input and render, the aux renders, then the ``ortho_axes`` views (``default``) or the six asset views
     (``permute_axis``). Assumes the task has ``num_views + aux_views`` frames (the worst case)."""
     from gizmo_gym.render import PERMUTE_AXIS_VIEWS
-    from gizmo_gym.render.canonical import signed_axis
     from gizmo_gym.render.compose import ortho_caption
 
     main = range(env.num_views)
@@ -222,8 +221,7 @@ def turn_captions(env: EnvConfig, mode: str = "default") -> list[str]:
     if mode == "permute_axis":
         return captions + [ortho_caption(a, "asset") for a in PERMUTE_AXIS_VIEWS]
     captions += [f"aux {k}: render" for k in range(env.num_views, env.num_views + env.aux_views)]
-    axes = env.kwargs().get("ortho_axes", ("x", "y", "z")) if env.ortho else ()
-    return captions + [ortho_caption(signed_axis(a), "ortho") for a in axes]
+    return captions + [ortho_caption(a, "ortho") for a in (env.signed_ortho_axes() if env.ortho else ())]
 
 
 def _stand_in_rejection() -> str:

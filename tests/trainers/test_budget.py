@@ -94,7 +94,8 @@ def test_worst_case_tokens_equal_the_tokenised_conversation(tiny_vlm_dir, name):
 def test_turn_texts_are_the_envs_own():
     from gizmo_gym.env_config import make_env
 
-    cfg = EnvConfig(image_size=64, num_views=2, aux_views=1, ortho=True, max_turns=3, invalid_action="reject")
+    cfg = EnvConfig(image_size=64, num_views=2, aux_views=1, ortho=True, ortho_axes=("x", "-z"), max_turns=3,
+                    invalid_action="reject")
     env = make_env(cfg)
     obs1, info1 = env.reset(seed=0)
     obs2, _, _, _, info2 = env.step("<switch_obs>permute_axis</switch_obs>")
@@ -163,6 +164,26 @@ def test_train_refuses_an_impossible_config_before_anything_loads(tiny_vlm_dir, 
         sft.train(sft_cfg(6, 2048))
     with pytest.raises(AssertionError, match="went past"):
         sft.train(sft_cfg(6, None))
+
+
+@pytest.mark.parametrize("history, window, images", [("full", 2, [0, 0, 10, 10]), ("full", None, [4, 10, 10, 10]),
+                                                     ("none", None, [4])])
+def test_sft_counts_the_episodes_its_data_manifest_describes(tiny_vlm_dir, tmp_path, history, window, images):
+    import json
+
+    from trainers.sft import SFTRunConfig
+
+    data = tmp_path / "expert"
+    data.mkdir()
+    env = dataclasses.asdict(EnvConfig(num_views=2, ortho=False, image_size=112, max_turns=4))
+    (data / "manifest.json").write_text(json.dumps({"format": 1, "config": {"env": env, "max_image_turns": window,
+                                                                            "history": history}}))
+    cfg = SFTRunConfig(model=str(tiny_vlm_dir), dataset=str(data), output_dir=str(tmp_path / "out"))
+    limits = run_limits(cfg)
+    assert limits.env_known and (limits.env.num_views, limits.env.max_turns, limits.max_image_turns) == (2, 4, window)
+    b = check_run(cfg)
+    assert [r.images for r in b.turns] == images
+    assert b.image_count * 16 == sum(r.image_tokens for r in b.rows)
 
 
 _ROW = re.compile(r"^\s+(\d+)\s+(system|default|permute_axis)\s+" + r"\s+".join([r"([\d,]+)"] * 6) + r"\s+(\S+)$")
