@@ -257,8 +257,9 @@ def _observation(env: EnvConfig, t: int, mode: str, last_error: str | None, targ
             "image_valid": np.ones(len(captions), np.int8)}
 
 
-def worst_case_conversation(env: EnvConfig, variants: list[tuple[str, str | None]], *, system_prompt: str = SYSTEM_PROMPT,
-                            max_image_turns: int | None = None, target=STAND_IN_TARGET, actions: list[str] | None = None) -> dict:
+def worst_case_conversation(env: EnvConfig, variants: list[tuple[str, str | None]], *,
+                            system_prompt: str = SYSTEM_PROMPT, max_image_turns: int | None = None,
+                            target=STAND_IN_TARGET, actions: list[str] | None = None) -> dict:
     """The conversation of an episode that shows ``variants[t]`` = ``(mode, last_error)`` on turn ``t + 1``, built
     by ``gizmo_gym.conversation.build_conversation`` (``images`` holds one ``None`` per image part).
 
@@ -401,7 +402,7 @@ def episode_budget(env_config: EnvConfig, model: str | ModelFacts, *, system_pro
     n_turns = env.max_turns if turns is None else turns
     counter = _Counter(facts.tokenizer)
     per_image = facts.image.tokens(env.image_size, env.image_size)
-    header = counter.text(f"<|im_start|>assistant\n")
+    header = counter.text("<|im_start|>assistant\n")
     closing = counter.text(f"{END_OF_TURN}\n")
     prompt = SYSTEM_PROMPT if system_prompt is None else system_prompt
 
@@ -463,11 +464,17 @@ def _sft_env(cfg) -> tuple[EnvConfig, str, bool, int | None, str]:
         data = man["config"]
         names = {f.name for f in dataclasses.fields(EnvConfig)}
         env = EnvConfig(**{k: v for k, v in data["env"].items() if k in names})
-        return env, f"{cfg.dataset}/manifest.json", True, data.get("max_image_turns"), data.get("history", "full")
+        window = data.get("max_image_turns") or data["env"].get("image_history")  # either spelling of the window
+        return env, f"{cfg.dataset}/manifest.json", True, window, data.get("history", "full")
     if cfg.scripted_warmup is not None:
         return cfg.scripted_warmup.env, "scripted_warmup.env", True, None, "full"
     return EnvConfig(), (f"EnvConfig defaults (an assumption: {cfg.dataset} has no expert.generate manifest "
                          "on this machine)"), False, None, "full"
+
+
+def _env_prompt(env: EnvConfig) -> str:
+    """The env options' own ``system_prompt`` where they set one, else ``SYSTEM_PROMPT``."""
+    return env.kwargs().get("system_prompt") or SYSTEM_PROMPT
 
 
 def run_limits(cfg) -> RunLimits:
@@ -480,14 +487,15 @@ def run_limits(cfg) -> RunLimits:
 
             model = yaml.safe_load(Path(cfg.init_sft_config).read_text()).get("model", cfg.model)
         return RunLimits(kind="grpo", model=model, env=cfg.env, env_source="the config's env", env_known=True,
-                         system_prompt=cfg.system_prompt or SYSTEM_PROMPT, assistant_tokens=cfg.max_new_tokens_per_turn,
+                         system_prompt=cfg.system_prompt or _env_prompt(cfg.env),
+                         assistant_tokens=cfg.max_new_tokens_per_turn,
                          turns=cfg.env.max_turns, max_image_turns=None, limit_name="max_completion_length",
                          limit=cfg.max_completion_length, bytes_per_value=bytes_per_value,
                          gradient_checkpointing=cfg.gradient_checkpointing)
     env, source, known, window, history = _sft_env(cfg)
     warm = cfg.scripted_warmup
     return RunLimits(kind="sft", model=cfg.model, env=env, env_source=source, env_known=known,
-                     system_prompt=(warm.system_prompt if warm is not None and warm.system_prompt else SYSTEM_PROMPT),
+                     system_prompt=(warm.system_prompt or _env_prompt(env)) if warm is not None else _env_prompt(env),
                      assistant_tokens=DEFAULT_ASSISTANT_TOKENS, turns=1 if history == "none" else env.max_turns,
                      max_image_turns=window, limit_name="max_length" if cfg.max_length is not None else None,
                      limit=cfg.max_length, bytes_per_value=bytes_per_value,
@@ -543,7 +551,8 @@ def check_run(cfg, *, processor=None, env_factory=None, train_dataset=None) -> E
         return None
     facts = model_facts(limits.model, processor)
     if facts is None:
-        print(f"== context budget not checked: {limits.model} is not on this machine and not in trainers.budget.FAMILY_TABLE")
+        print(f"== context budget not checked: {limits.model} is not on this machine and not in "
+              "trainers.budget.FAMILY_TABLE")
         return None
     b = _budget_for(limits, facts)
     check_budget(b, limits)
@@ -591,7 +600,8 @@ def plan_text(cfg, processor=None) -> str:
     lines = [
         f"== context budget plan ({limits.kind}): model {limits.model}",
         f"   numbers from: {f.source}",
-        f"   images: patch {f.image.patch_size}, merge {f.image.merge_size}, pixels {f.image.min_pixels:,}..{f.image.max_pixels:,}; "
+        f"   images: patch {f.image.patch_size}, merge {f.image.merge_size}, "
+        f"pixels {f.image.min_pixels:,}..{f.image.max_pixels:,}; "
         f"a {env.image_size}x{env.image_size} image -> {'x'.join(map(str, f.image.resized(env.image_size, env.image_size)))}"
         f" -> {b.tokens_per_image} tokens",
         f"   env ({limits.env_source}): {env.num_views} views, {env.aux_views} aux, ortho {env.ortho}, {env.image_size} px, "
@@ -628,13 +638,12 @@ def plan_text(cfg, processor=None) -> str:
                  + ("fits" if not problems else "DOES NOT FIT: " + "; ".join(problems))
                  + ("" if limits.env_known else " (env assumed; trainers.sft.train does not check it)"))
     act = activation_estimate(b, seq, bytes_per_value=limits.bytes_per_value, checkpointing=limits.gradient_checkpointing)
-    k = ACTIVATION_VALUES_PER_LAYER_TOKEN
+    k, nb = ACTIVATION_VALUES_PER_LAYER_TOKEN, limits.bytes_per_value
+    layers = f"(layers {f.layers} + {k})" if limits.gradient_checkpointing else f"{k} x layers {f.layers}"
     lines += [
-        f"   activation memory of one training sequence (an ESTIMATE; {limits.bytes_per_value}-byte values, gradient "
+        f"   activation memory of one training sequence (an ESTIMATE; {nb}-byte values, gradient "
         f"checkpointing {'on' if limits.gradient_checkpointing else 'off'}):",
-        f"     language model {_size(act['language_model'])} = "
-        + (f"(layers {f.layers} + {k}) x seq {seq:,} x hidden {f.hidden} x {limits.bytes_per_value} B" if limits.gradient_checkpointing
-           else f"{k} x layers {f.layers} x seq {seq:,} x hidden {f.hidden} x {limits.bytes_per_value} B"),
+        f"     language model {_size(act['language_model'])} = {layers} x seq {seq:,} x hidden {f.hidden} x {nb} B",
         f"     logits {_size(act['logits'])} = seq {seq:,} x vocab {f.vocab} x 4 B (fp32, every position: an upper bound)",
         f"     vision tower {_size(act['vision_tower'])} over {act['patches']:,} patches, depth {f.vision_depth}, hidden "
         f"{f.vision_hidden} (same formula; only when its layers are trained)",
