@@ -529,13 +529,14 @@ def check_budget(b: EpisodeBudget, limits: RunLimits) -> None:
     if not problems:
         return
     top = max(b.turns, key=lambda r: r.total)
-    ctx = b.facts.context_length
+    ctx, seq = b.facts.context_length, (b.rollout_total if limits.kind == "grpo" else b.total)
+    if ctx is not None and seq <= ctx:
+        problems.append(f"the whole sequence {seq:,} fits the model context {ctx:,}")
     raise ConfigError(
         f"context budget: the worst-case episode does not fit: {len(b.turns)} turns x up to {top.total:,} tokens a "
         f"turn ({top.images} images x {b.tokens_per_image} = {top.image_tokens:,} image + {top.text_tokens:,} text + "
         f"{top.assistant_tokens} assistant){' (text estimated)' if not b.text_exact else ''}: " + "; ".join(problems)
-        + f" (limit {limits.limit_name or 'none'} {limits.limit or '-'}, model context "
-        f"{f'{ctx:,}' if ctx else 'unknown'}); use fewer env.max_turns / num_views / image_size, or raise the limit "
+        + "; use fewer env.max_turns / num_views / image_size, or raise the limit "
         "(python -m trainers.sft|grpo --config C --plan shows every turn)")
 
 

@@ -122,7 +122,8 @@ def test_check_refuses_the_issue_config_and_accepts_one_that_fits(tmp_path):
     msg = str(e.value)
     assert "\n" not in msg
     for part in ("12 turns x up to", "(14 images x 256 = 3,584 image", "160 assistant) (text estimated)",
-                 "after the first prompt > max_completion_length 32,768", "model context 128,000"):
+                 "after the first prompt > max_completion_length 32,768; the whole sequence",
+                 "fits the model context 128,000"):
         assert part in msg, part
 
     b = episode_budget(cfg.env, cfg.model, max_new_tokens_per_turn=160)
