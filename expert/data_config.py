@@ -45,7 +45,8 @@ class DataConfig:
         inject_prob, inject_max: injection probability per eligible turn (0 to 1) and cap per trajectory (>= 0).
         history: ``"full"`` (one multi-turn conversation per trajectory) or ``"none"`` (each turn its own
             example: current observation only, target = the full remaining correction or ``stop``).
-        max_image_turns: keep images of only the last N turns in each conversation (N >= 1; None = all).
+        max_image_turns: deprecated spelling of ``env.image_history`` (images of only the last N turns; None =
+            all); when set, ``env.image_history`` takes its value (setting both to different values is an error).
         shard_size: conversations per Parquet shard (>= 1).
         image_format: ``"png"`` (lossless, compress level 1) or ``"jpeg"`` (quality 95, ~10x faster).
         workers: worker processes, >= 1 (``--workers`` overrides).
@@ -112,6 +113,10 @@ class DataConfig:
             raise ConfigError(f"history: expected one of {list(HISTORY_MODES)}, got {self.history!r}")
         if self.max_image_turns is not None:
             check_int("max_image_turns", self.max_image_turns, 1, allowed="an integer >= 1 or null")
+            if self.env.image_history not in (None, self.max_image_turns):
+                raise ConfigError(f"max_image_turns: {self.max_image_turns} contradicts env.image_history: "
+                                  f"{self.env.image_history}; set only env.image_history")
+            self.env = self.env.replace(image_history=self.max_image_turns)
         check_int("shard_size", self.shard_size, 1)
         if self.image_format not in IMAGE_FORMATS:
             raise ConfigError(f"image_format: expected one of {list(IMAGE_FORMATS)}, got {self.image_format!r}")

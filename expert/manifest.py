@@ -140,6 +140,21 @@ def read_manifest(out: str | os.PathLike) -> dict | None:
         raise DatasetError(f"{p}: not valid JSON ({e})") from None
     if not isinstance(man, dict):
         raise DatasetError(f"{p}: expected a JSON object")
+    return _with_new_env_defaults(man)
+
+
+def _with_new_env_defaults(man: dict) -> dict:
+    """A manifest written before an env option existed reads as if it recorded that option at its default
+    (the rows it holds were made with the behaviour the default keeps), so adding an option to ``EnvConfig``
+    does not make older sets refuse to extend."""
+    from gizmo_gym.env_config import EnvConfig
+
+    env = man.get("fingerprint", {}).get("config", {}).get("env") if isinstance(man.get("fingerprint"), dict) else None
+    if isinstance(env, dict):
+        defaults = json.loads(json.dumps(dataclasses.asdict(EnvConfig())))
+        for k, v in defaults.items():
+            if k not in ("tasks", "task_config"):
+                env.setdefault(k, v)
     return man
 
 

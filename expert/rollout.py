@@ -52,7 +52,6 @@ def rollout_conversation(env, cfg: DataConfig, i: int, timings: dict | None = No
     from expert.inject import InjectingExpert, InjectionConfig
     from expert.policy import ExpertPolicy, nearest_symmetric_target
     from gizmo_gym.actions import Stop, format_action
-    from gizmo_gym.conversation import build_conversation
 
     t0 = time.perf_counter()
     task = conversation_task(env, cfg, i)
@@ -89,7 +88,7 @@ def rollout_conversation(env, cfg: DataConfig, i: int, timings: dict | None = No
     }
     rows = []
     if cfg.history == "full":
-        conv = build_conversation(observations, actions, train=train, max_image_turns=cfg.max_image_turns, as_pil=False)
+        conv = base.conversation(observations, actions, train=train, as_pil=False)
         rows.append({**meta, "messages": conv["messages"], "images": conv["images"], "train": train})
     else:  # "none": each visited state alone, labelled with the whole remaining correction (or stop)
         full = ExpertPolicy(seed=seed)
@@ -97,7 +96,7 @@ def rollout_conversation(env, cfg: DataConfig, i: int, timings: dict | None = No
             st = states[t]
             upd = full.plan_update(st, nearest_symmetric_target(st, task.target, task.symmetry), turns_left=1)
             label = format_action(upd if upd is not None else Stop())
-            conv = build_conversation([ob], [label], as_pil=False)
+            conv = base.conversation([ob], [label], as_pil=False)
             rows.append({**meta, "turn": t, "messages": conv["messages"], "images": conv["images"], "train": [True]})
     t3 = time.perf_counter()
     if timings is not None:

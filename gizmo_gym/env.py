@@ -114,6 +114,9 @@ class GizmoPlacementEnv(gym.Env):
         overlay_gizmo: bool = True,
         captions: bool = True,
         cloud: str = "scene",
+        cloud_color: Sequence[int] | None = None,
+        system_prompt: str | None = None,
+        image_history: int | None = None,
         image_size: int = 448,
         invalid_action: str = "terminate",
         exclude_symmetric: bool = False,
@@ -127,7 +130,8 @@ class GizmoPlacementEnv(gym.Env):
             initializer=initializer, max_turns=_plain(max_turns), num_views=_plain(num_views),
             aux_views=_plain(aux_views), ortho=_plain(ortho), ortho_axes=ortho_axes,
             overlay_asset=_plain(overlay_asset), overlay_gizmo=_plain(overlay_gizmo), captions=_plain(captions),
-            cloud=cloud, image_size=_plain(image_size), invalid_action=invalid_action,
+            cloud=cloud, cloud_color=None if cloud_color is None else tuple(_plain(c) for c in cloud_color),
+            system_prompt=system_prompt, image_history=_plain(image_history), image_size=_plain(image_size), invalid_action=invalid_action,
             exclude_symmetric=_plain(exclude_symmetric), asset_points=_plain(asset_points),
         ).validate()
         if render_mode not in (None, "rgb_array"):
@@ -141,6 +145,10 @@ class GizmoPlacementEnv(gym.Env):
         self.overlay_gizmo = bool(overlay_gizmo)
         self.captions = bool(captions)
         self.cloud = cloud
+        self.cloud_color = config.cloud_color
+        #: The conversation options (see :meth:`conversation`).
+        self.system_prompt = system_prompt
+        self.image_history = config.image_history
         self.image_size = int(image_size)
         self.invalid_action = invalid_action
         self.exclude_symmetric = bool(exclude_symmetric)
@@ -212,6 +220,24 @@ class GizmoPlacementEnv(gym.Env):
     def num_tasks(self) -> int | None:
         """``len(task_source)``, or ``None`` when tasks are generated (the generator has no end)."""
         return None if self._task_source is None else len(self._task_source)
+
+    # ------------------------------------------------------------------ conversations
+    def conversation(self, observations, actions, *, train=None, as_pil: bool = True) -> dict:
+        """The chat conversation (``messages`` + ``images``) of an episode's observations and actions, built by
+        ``gizmo_gym.conversation.build_conversation`` with this env's ``system_prompt`` and ``image_history``:
+        the one place expert data, SFT warm-up sets, GRPO rollouts and evaluation take their text from.
+
+        Args:
+            observations: this env's observations, one per turn.
+            actions: the action texts taken after each (one fewer while awaiting the next action).
+            train: per-assistant-turn loss flags (default all True).
+            as_pil: images as ``PIL.Image`` (TRL's format) or numpy arrays.
+        """
+        from gizmo_gym.conversation import SYSTEM_PROMPT, build_conversation
+
+        return build_conversation(observations, actions, train=train, as_pil=as_pil,
+                                  system_prompt=SYSTEM_PROMPT if self.system_prompt is None else self.system_prompt,
+                                  max_image_turns=self.image_history)
 
     # ------------------------------------------------------------------ task handling
     def _task_option(self, options) -> Any:
@@ -309,6 +335,8 @@ class GizmoPlacementEnv(gym.Env):
 
             task = self.task
             points, colors = (task.scene_points, task.scene_colors) if self.cloud == "scene" else _target_cloud(task)
+            if self.cloud_color is not None:
+                colors = np.broadcast_to(np.asarray(self.cloud_color, np.uint8), np.shape(points))
             frames = [(f.rgb, f.K, f.cam_to_world) for f in task.frames[: self.num_views + self.aux_views]]
             self._renderer = ObservationRenderer(
                 points, colors, task.asset_vertices, task.asset_faces, task.asset_colors,

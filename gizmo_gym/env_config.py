@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from gizmo_gym.config import check_int
+from gizmo_gym.config import check_int, is_int
 from gizmo_gym.errors import ConfigError
 
 __all__ = ["CLOUDS", "ENV_ID", "EnvConfig", "INVALID_POLICIES", "make_env"]
@@ -87,6 +87,17 @@ class EnvConfig:
     """The point cloud of the overlays: ``scene`` (the fused scene cloud) or ``target`` (only the target's
     observed points: the valid depth inside the mask of every capture frame that has one, back-projected,
     with that frame's colours; a task without any mask raises ``TaskError``)."""
+    cloud_color: tuple[int, int, int] | None = None
+    """Paint every overlay cloud point this RGB colour (three integers 0-255) instead of its captured colour;
+    ``None`` keeps the captured colours. With one colour the cloud's shape is its only cue (the skill
+    diagnostic draws the target's points white). YAML: a list; stored as a tuple."""
+    system_prompt: str | None = None
+    """System prompt of every chat conversation built from this env's observations (``None``:
+    ``gizmo_gym.conversation.SYSTEM_PROMPT``). Expert data, SFT, GRPO rollouts and evaluation all take it from
+    here, so a policy is trained and scored on the same text."""
+    image_history: int | None = None
+    """Images of only the ``N`` newest observations in a conversation; older user turns keep their text with
+    the marker "(images of this turn omitted)". ``None``: every image of the history (the paper's ``h_t``)."""
     image_size: int = 448
     """Side of every image in pixels (32-2048)."""
     invalid_action: str = "terminate"
@@ -99,8 +110,9 @@ class EnvConfig:
 
     def __post_init__(self):
         # a YAML / Python list of axes is kept as a tuple: the config stays hashable and compares by value
-        if isinstance(self.ortho_axes, list):
-            object.__setattr__(self, "ortho_axes", tuple(self.ortho_axes))
+        for name in ("ortho_axes", "cloud_color"):
+            if isinstance(getattr(self, name), list):
+                object.__setattr__(self, name, tuple(getattr(self, name)))
 
     def validate(self) -> "EnvConfig":
         """Check every field; return ``self``.
@@ -108,14 +120,14 @@ class EnvConfig:
         Raises:
             ConfigError: naming the field (``env.<name>``) and what is allowed.
         """
-        from gizmo_gym.tasks.initializers import INITIALIZERS
+        from gizmo_gym.tasks.initializers import ALL_INITIALIZERS
 
         for name in ("tasks", "task_config"):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, str) and v):
                 raise ConfigError(f"env.{name}: expected a path or null, got {v!r}")
-        if self.initializer is not None and self.initializer not in INITIALIZERS:
-            raise ConfigError(f"env.initializer: expected one of {list(INITIALIZERS)} or null, got {self.initializer!r}")
+        if self.initializer is not None and self.initializer not in ALL_INITIALIZERS:
+            raise ConfigError(f"env.initializer: expected one of {list(ALL_INITIALIZERS)} or null, got {self.initializer!r}")
         _int("max_turns", self.max_turns, 1)
         _int("num_views", self.num_views, 1, MAX_VIEWS)
         _int("aux_views", self.aux_views, 0, MAX_AUX_VIEWS)
@@ -129,6 +141,13 @@ class EnvConfig:
         self.signed_ortho_axes()
         if self.cloud not in CLOUDS:
             raise ConfigError(f"env.cloud: expected one of {list(CLOUDS)}, got {self.cloud!r}")
+        c = self.cloud_color
+        if c is not None and not (isinstance(c, tuple) and len(c) == 3 and all(is_int(x) and 0 <= x <= 255 for x in c)):
+            raise ConfigError(f"env.cloud_color: expected null or three integers from 0 to 255 (RGB), got {c!r}")
+        if self.system_prompt is not None and not (isinstance(self.system_prompt, str) and self.system_prompt.strip()):
+            raise ConfigError(f"env.system_prompt: expected a non-empty string or null, got {self.system_prompt!r}")
+        if self.image_history is not None:
+            check_int("env.image_history", self.image_history, 1, allowed="an integer >= 1 or null")
         return self
 
     def signed_ortho_axes(self) -> tuple[str, ...]:

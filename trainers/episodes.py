@@ -27,15 +27,20 @@ class TaskSource:
     Args:
         tasks: a task directory, a generation YAML, or None (embedded default generator).
         real: ``"ycbv"`` or a directory of real tasks (overrides ``tasks``).
-        num: the first ``num`` tasks (None: all of a directory or of the real frames; 20 generated).
+        num: ``num`` tasks from ``first`` on (None: the rest of a directory or of the real frames; 20 generated).
         seed: seed of the YCB-Video loader.
+        first: index of the first task: task ``k`` of this source is task ``first + k`` of the directory or
+            real set, or the generated task of seed ``first + k`` (a disjoint split of the same family, e.g. a
+            validation split next to the test tasks ``0 .. num - 1``).
     """
 
-    def __init__(self, tasks: str | None = None, real: str | None = None, num: int | None = None, seed: int = 0):
+    def __init__(self, tasks: str | None = None, real: str | None = None, num: int | None = None, seed: int = 0,
+                 first: int = 0):
         from gizmo_gym import tasks as T
 
         self._list = None
         self._gen = None
+        self.first = int(first)
         if real is not None:
             if real == "ycbv":
                 from gizmo_gym.tasks.real import default_ycbv_root, load_ycbv_tasks
@@ -57,9 +62,11 @@ class TaskSource:
             self._gen = T.default_config()
             self.name = "generated:default"
         if self._list is not None:
-            n = len(self._list)
-            if n == 0:
+            n = len(self._list) - self.first
+            if len(self._list) == 0:
                 raise TaskError(f"tasks: no task files in {tasks or real}")
+            if n <= 0:
+                raise TaskError(f"first_task: {self.first} is past the last of the {len(self._list)} tasks of {tasks or real}")
             self.num = n if num is None else min(int(num), n)
         else:
             self.num = DEFAULT_NUM_GENERATED if num is None else int(num)
@@ -71,10 +78,10 @@ class TaskSource:
         if not 0 <= k < self.num:
             raise IndexError(k)
         if self._list is not None:
-            return self._list[k]
+            return self._list[self.first + k]
         from gizmo_gym.tasks import generate_task
 
-        return generate_task(self._gen, k)
+        return generate_task(self._gen, self.first + k)
 
 
 def initial_pose(task, k: int, name: str, seed: int):
@@ -136,7 +143,6 @@ def run_episode(env, policy, task, x0, initializer: str, seed: int, *, record_ob
         ``final_metrics``, ``turn_metrics`` (after each turn), ``actions`` (texts) and ``action_info``,
         ``turns``, ``stopped``, ``invalid_actions``, ``reward``; plus ``observations`` when recorded.
     """
-    from gizmo_gym.conversation import build_conversation
     from trainers.policies import PolicyInput
 
     needs_images = getattr(policy, "needs_images", True)
@@ -150,7 +156,7 @@ def run_episode(env, policy, task, x0, initializer: str, seed: int, *, record_ob
     t0 = time.perf_counter()
     while not (terminated or truncated):
         if needs_images:
-            conv = build_conversation(observations, actions)
+            conv = env.unwrapped.conversation(observations, actions)
             images = [blank_like(im) for im in conv["images"]] if blank_images else conv["images"]
             pin = PolicyInput(conv["messages"], images, info, env)
         else:

@@ -35,6 +35,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from gizmo_gym.env_config import IMAGE_SIZE_RANGE, EnvConfig, make_env
+from gizmo_gym.config import check_int
 from gizmo_gym.errors import ConfigError, GizmoError
 from gizmo_gym.sharding import parse_shard, shard_arg
 from trainers.episodes import TaskSource, episode_seed, initial_pose, is_hard, run_episode
@@ -63,7 +64,10 @@ class EvalConfig:
             env's embedded default generator (``gizmo_gym.tasks.default_config()``).
         real: ``"ycbv"`` (the real YCB-Video frames in ``../shared/realdata/ycbv``) or a directory of real
             task files; replaces ``tasks``.
-        num: number of tasks (the first ``num``; None = all of a directory, 20 generated).
+        num: number of tasks (``num`` from ``first_task`` on; None = the rest of a directory, 20 generated).
+        first_task: index of the first task (generated: its task seed), so that ``first_task: 900000`` gives
+            a split disjoint from the test tasks ``0 .. num - 1`` (scenes too: a scene holds
+            ``targets_per_scene`` consecutive seeds).
         initializers: initial-pose distributions to evaluate from (``gizmo_gym.tasks.INITIALIZERS``), or
             ``["stored"]`` for each task's stored ``x0``.
         seed: seeds the initial poses (``[seed, k, j]``) and the policies (per episode).
@@ -89,6 +93,7 @@ class EvalConfig:
     tasks: str | None = None
     real: str | None = None
     num: int | None = None
+    first_task: int = 0
     initializers: list[str] = field(default_factory=lambda: ["random", "boxer", "any6d", "sam3d"])
     seed: int = 0
     hard: bool = False
@@ -122,6 +127,7 @@ class EvalConfig:
             raise ConfigError(f"initializers: expected names from {list(INITIALIZERS)} or 'stored', got {self.initializers}")
         if self.num is not None and self.num < 1:
             raise ConfigError(f"num: expected an integer >= 1 or null, got {self.num!r}")
+        check_int("first_task", self.first_task, 0, 2**31 - 2)
         if self.workers < 1:
             raise ConfigError(f"workers: expected an integer >= 1, got {self.workers!r}")
         if self.report_samples < 0:
@@ -161,7 +167,7 @@ def _worker_setup(cfg: EvalConfig) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from trainers.baselines import make_policy
 
-    _WORKER.update(cfg=cfg, source=TaskSource(cfg.tasks, cfg.real, cfg.num, cfg.seed), env=make_env(cfg.env),
+    _WORKER.update(cfg=cfg, source=TaskSource(cfg.tasks, cfg.real, cfg.num, cfg.seed, cfg.first_task), env=make_env(cfg.env),
                    policy=make_policy(cfg.policy, cfg.seed))
 
 
@@ -184,7 +190,7 @@ def _run_block(ks: list[int]) -> list[dict]:
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     """Run every episode of ``cfg`` (in ``cfg.workers`` processes) and return ``{"meta", "episodes"}``."""
     cfg.validate()
-    source = TaskSource(cfg.tasks, cfg.real, cfg.num, cfg.seed)
+    source = TaskSource(cfg.tasks, cfg.real, cfg.num, cfg.seed, cfg.first_task)
     shard = parse_shard(cfg.shard)
     blocks = [list(range(b, min(b + BLOCK, len(source)))) for b in range(0, len(source), BLOCK)]
     blocks = [b for i, b in enumerate(blocks) if shard.owns(i)]
@@ -293,6 +299,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="YAML of an EvalConfig (configs/eval/*.yaml); flags override it")
     p.add_argument("--policy", default=None, help="noop | random | expert | icp | icp-single | hf:PATH")
     p.add_argument("--num", type=int, default=None, help="number of tasks (default: all of a directory, 20 generated)")
+    p.add_argument("--first-task", type=int, default=None, help="index (generated: seed) of the first task (default 0)")
     p.add_argument("--tasks", default=None, help="task directory or task-generation YAML (default: the env's generator)")
     p.add_argument("--real", default=None, help="'ycbv' (../shared/realdata/ycbv) or a directory of real tasks")
     p.add_argument("--initializer", default=None, help="comma-separated initializers (default: all four) or 'stored'")
@@ -315,7 +322,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 #: (flag attribute, EvalConfig field) of the run flags; (flag attribute, EnvConfig field) of the env flags.
-_RUN_FLAGS = (("policy", "policy"), ("num", "num"), ("tasks", "tasks"), ("real", "real"), ("hard", "hard"),
+_RUN_FLAGS = (("policy", "policy"), ("num", "num"), ("first_task", "first_task"), ("tasks", "tasks"), ("real", "real"), ("hard", "hard"),
               ("workers", "workers"), ("seed", "seed"), ("report_samples", "report_samples"),
               ("blank_images", "blank_images"))
 _ENV_FLAGS = (("image_size", "image_size"), ("num_views", "num_views"), ("max_turns", "max_turns"))

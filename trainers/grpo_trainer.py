@@ -57,8 +57,9 @@ class GRPORunConfig:
     env: RolloutEnvConfig = field(default_factory=RolloutEnvConfig)
     """Rollout environment (``gymnasium.make`` options through ``gizmo_gym.env_config.make_env``)."""
     system_prompt: str | None = None
-    """System prompt of the rollout conversations (``None``: ``gizmo_gym.conversation.SYSTEM_PROMPT``; the
-    tiny CPU demo uses a one-line prompt to keep its context short). Must match the SFT data's."""
+    """Older spelling of ``env.system_prompt`` (the system prompt of the rollout conversations; ``None``: the
+    env's, whose default is ``gizmo_gym.conversation.SYSTEM_PROMPT``). Setting both to different texts is an
+    error. Must match the SFT data's."""
     lora: LoraSettings = field(default_factory=LoraSettings)
     """LoRA or full fine-tuning."""
     iterations: int = 100
@@ -140,6 +141,11 @@ class GRPORunConfig:
     ``output_dir``/final must be ``model``); lets the CPU demo run from a fresh clone."""
 
     def __post_init__(self):
+        if self.system_prompt is not None and self.env.system_prompt not in (None, self.system_prompt):
+            raise ConfigError("system_prompt and env.system_prompt differ; set only env.system_prompt")
+        if self.env.image_history is not None:
+            raise ConfigError(f"env.image_history: {self.env.image_history}: GRPO rollouts keep every image of the "
+                              f"episode (one token sequence per rollout); set it to null")
         if self.num_generations < 2:
             raise ConfigError("num_generations must be >= 2 (a group needs a ranking)")
         batch = self.prompts_per_iteration * self.num_generations

@@ -117,7 +117,7 @@ def _render_samples(out: Path, meta: dict, episodes: list[dict], picks: list[int
     from trainers.policies import ScriptedPolicy
 
     cfg = meta["config"]
-    source = TaskSource(cfg["tasks"], cfg["real"], cfg["num"], cfg["seed"])
+    source = TaskSource(cfg["tasks"], cfg["real"], cfg["num"], cfg["seed"], cfg.get("first_task", 0))
     env = make_env(EnvConfig(**cfg["env"]), image_size=cfg["report_image_size"])
     files = out / "report_files"
     files.mkdir(exist_ok=True)

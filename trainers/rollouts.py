@@ -131,7 +131,8 @@ class RolloutCollector:
         group_size: K.
         max_new_tokens_per_turn: the per-turn cap (reserved in the budget check before each turn).
         max_completion_length: token budget of a rollout after its first prompt.
-        system_prompt: the conversations' system prompt (``None``: ``gizmo_gym.conversation.SYSTEM_PROMPT``).
+        system_prompt: the conversations' system prompt (``None``: the env's ``system_prompt`` option, i.e. the
+            conversation of ``env.unwrapped.conversation``).
         seed: the run seed (selects the refill seed stream).
     """
 
@@ -142,7 +143,7 @@ class RolloutCollector:
         self.group_size = group_size
         self.max_new_tokens_per_turn = max_new_tokens_per_turn
         self.max_completion_length = max_completion_length
-        self.conversation_kwargs = {} if system_prompt is None else {"system_prompt": system_prompt}
+        self.system_prompt = system_prompt
         self.seed = seed
         self.refills = 0
         """Refill seeds drawn so far (the next is ``refill_seed(seed, refills + 1)``)."""
@@ -177,7 +178,8 @@ class RolloutCollector:
         return rollouts
 
     def _start(self, env, obs) -> Rollout:
-        conv = build_conversation([obs], [], **self.conversation_kwargs)
+        conv = (env.unwrapped.conversation([obs], []) if self.system_prompt is None
+                else build_conversation([obs], [], system_prompt=self.system_prompt))
         text = self.processor.apply_chat_template(conv["messages"], tokenize=False, add_generation_prompt=True)
         ids = list(encode_text(self.processor, text, conv["images"]))
         return Rollout(env=env, ids=ids, prompt_len=len(ids), images=list(conv["images"]))

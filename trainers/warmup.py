@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 from gizmo_gym.actions import Stop, UpdatePose, format_action
 from gizmo_gym.env_config import EnvConfig, make_env
+from gizmo_gym.errors import ConfigError
 
 EPISODE_SEED_STRIDE = 100_003
 """Episode ``i`` of warm-up seed ``s`` resets the env with seed ``s * EPISODE_SEED_STRIDE + i``."""
@@ -52,7 +53,13 @@ class ScriptedWarmup:
     seed: int = 0
     """Seed of tasks and edits."""
     system_prompt: str | None = None
-    """Conversation system prompt (``None``: the env's ``SYSTEM_PROMPT``); must match the GRPO config's."""
+    """Older spelling of ``env.system_prompt`` (``None``: the env's); must match the GRPO config's."""
+
+    def __post_init__(self):
+        if self.system_prompt is not None:
+            if self.env.system_prompt not in (None, self.system_prompt):
+                raise ConfigError("scripted_warmup: system_prompt and env.system_prompt differ; set only env.system_prompt")
+            self.env = self.env.replace(system_prompt=self.system_prompt)
 
     @property
     def max_edits(self) -> int:
@@ -74,8 +81,6 @@ def scripted_warmup_dataset(cfg: ScriptedWarmup):
     """Record ``cfg.episodes`` scripted episodes as a ``datasets.Dataset`` (``messages``, ``images``, metadata)."""
     from datasets import Dataset
 
-    from gizmo_gym.conversation import build_conversation
-
     env = make_env(cfg.env)
     rng = random.Random(cfg.seed)
     rows = []
@@ -90,8 +95,7 @@ def scripted_warmup_dataset(cfg: ScriptedWarmup):
                 actions = actions[: t + 1]
                 break
             observations.append(obs)
-        kwargs = {} if cfg.system_prompt is None else {"system_prompt": cfg.system_prompt}
-        conv = build_conversation(observations, actions, **kwargs)
+        conv = env.unwrapped.conversation(observations, actions)
         rows.append({**conv, "final_reward": float(reward), "n_edits": len(actions) - 1})
     env.close()
     return Dataset.from_list(rows)

@@ -137,6 +137,28 @@ def test_growing_num_writes_exactly_the_missing_conversations(conf, uninterrupte
     assert rows(out) == uninterrupted[1] and shard_bytes(out) == uninterrupted[2]
 
 
+def test_a_set_written_before_an_env_option_existed_still_extends(conf, uninterrupted, tmp_path, capsys):
+    """A manifest without the env options added later (here captions, cloud, system_prompt) reads them at their
+    defaults: the set extends to the same rows as an uninterrupted run; a recorded non-default still refuses."""
+    out = tmp_path / "o"
+    assert cli(conf, out, "--num", "3") == 0
+    path = out / "manifest.json"
+    man = json.loads(path.read_text())
+    env = man["fingerprint"]["config"]["env"]
+    for k in ("captions", "cloud", "system_prompt"):
+        del env[k]
+    path.write_text(json.dumps(man))
+    assert cli(conf, out, "--num", str(NUM)) == 0
+    assert rows(out) == uninterrupted[1]
+    man = json.loads(path.read_text())
+    man["fingerprint"]["config"]["env"]["captions"] = False
+    path.write_text(json.dumps(man))
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        cli(conf, out, "--num", str(NUM + 1))
+    assert "config.env.captions: False -> True" in capsys.readouterr().err
+
+
 def test_another_seed_or_env_over_a_set_is_refused_naming_the_fields(conf, uninterrupted, tmp_path, capsys):
     out = tmp_path / "o"
     shutil.copytree(uninterrupted[0], out)

@@ -45,8 +45,13 @@ def test_env_options_come_from_env_config_with_the_rl_defaults(tmp_path):
     assert (env.initializer, env.exclude_symmetric, env.max_turns, env.image_size, env.ortho, env.num_views) == \
         ("random", True, 5, 448, True, 1)
     assert GRPORunConfig(model="m", output_dir="o").env == env.replace(max_turns=12)
-    part.write_text("model: m\noutput_dir: o\nenv:\n  system_prompt: hi\n")  # a conversation option, not the env's
+    part.write_text("model: m\noutput_dir: o\nenv:\n  system_prompt: hi\n")  # the env's conversation option
+    assert load_config(part, GRPORunConfig).env.system_prompt == "hi"
+    part.write_text("model: m\noutput_dir: o\nsystem_prompt: ho\nenv:\n  system_prompt: hi\n")
     with pytest.raises(ConfigError, match="env.system_prompt"):
+        load_config(part, GRPORunConfig)
+    part.write_text("model: m\noutput_dir: o\nenv:\n  image_history: 2\n")
+    with pytest.raises(ConfigError, match="env.image_history"):
         load_config(part, GRPORunConfig)
 
 

@@ -1,0 +1,25 @@
+# Expert SFT data of the skill diagnostic (configs/tasks/skill.yaml; docs/training.md "A skill from pixels").
+# Each conversation: `rotate z = -45` or `+45` (whichever undoes the start's turn), then `stop`.
+# The observation shows what decides the sign at 56 px: the orthographic view along local z with only the
+# target's own points in white (cloud: target, cloud_color), no asset surface, no gizmo, no captions; the box
+# outline stays.
+num: 600
+seed: 1                   # conversation i uses task seed 1_000_003 + i; evaluation uses task seeds 0, 1, ...
+env:                      # the env's options (gizmo_gym.env_config.EnvConfig; docs/env.md)
+  task_config: configs/tasks/skill.yaml
+  image_size: 56
+  max_turns: 2
+  num_views: 1
+  ortho: true
+  ortho_axes: [z]
+  overlay_asset: false
+  overlay_gizmo: false
+  captions: false
+  cloud: target
+  cloud_color: [255, 255, 255]
+initializers: [yaw]
+inject: false             # two turns: nothing to recover from
+history: full
+shard_size: 100
+image_format: png
+workers: 1
