@@ -32,6 +32,8 @@ ENV_ID = "GizmoPlacement-v0"
 INVALID_POLICIES = ("terminate", "reject")
 CLOUDS = ("scene", "target")
 """Point clouds the overlays can show: the fused scene, or only the target's own observed points."""
+NON_LAYOUT_FIELDS = ("tasks", "task_config", "initializer", "exclude_symmetric", "asset_points")
+"""The options that pick tasks or score them, not what an observation looks like (see ``EnvConfig.layout``)."""
 MAX_VIEWS = 4
 """Main views: the paper shows at most four capture frames."""
 MAX_AUX_VIEWS = 8
@@ -179,6 +181,15 @@ class EnvConfig:
         if unknown:
             raise ConfigError(f"env: unknown option(s) {unknown}; known: {sorted(f.name for f in dataclasses.fields(self))}")
         return dataclasses.replace(self, **changes)
+
+    def layout(self) -> dict[str, Any]:
+        """The options that decide what a policy sees and how its conversation reads (views, image size, overlay
+        and cloud options, system prompt, image history, turn budget, invalid-action policy), as plain data. Two
+        configs with equal layouts show a policy the same kind of observation whatever their tasks are; data,
+        SFT, GRPO and evaluation of one policy must agree on it."""
+        out = {k: v for k, v in dataclasses.asdict(self).items() if k not in NON_LAYOUT_FIELDS}
+        out["ortho_axes"] = list(self.signed_ortho_axes()) if self.ortho else []
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
 
     def kwargs(self) -> dict[str, Any]:
         """The keyword arguments of ``gymnasium.make(ENV_ID, ...)``."""

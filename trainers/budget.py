@@ -174,15 +174,15 @@ def model_facts(model: str, processor=None) -> ModelFacts | None:
     :mod:`trainers.tiny` would build, made in memory —, or a hub id already in the local cache; never a download);
     else :data:`FAMILY_TABLE` by name; else None.
     """
-    from trainers.models import TINY_PREFIX
+    from trainers.models import parse_tiny
 
     path = model
-    if model.startswith(TINY_PREFIX):
-        path = model[len(TINY_PREFIX):]
+    if parse_tiny(model) is not None:
+        path, size = parse_tiny(model)
         if not (Path(path) / "config.json").is_file() and processor is None:
             from trainers import tiny
 
-            processor = tiny.build_processor()  # what build_tiny_vlm(DIR) writes there, with its defaults
+            processor = tiny.build_processor(image_size=size)  # what build_tiny_vlm(DIR) writes there
             return ModelFacts(name=model, source="tiny VLM settings (trainers.tiny; DIR not built yet)",
                               image=_image_settings(processor.image_processor),
                               context_length=tiny.TEXT_CONFIG["max_position_embeddings"],

@@ -163,12 +163,12 @@ class EvalConfig:
 _WORKER: dict = {}
 
 
-def _worker_setup(cfg: EvalConfig) -> None:
+def _worker_setup(cfg: EvalConfig, policy=None) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from trainers.baselines import make_policy
 
     _WORKER.update(cfg=cfg, source=TaskSource(cfg.tasks, cfg.real, cfg.num, cfg.seed, cfg.first_task), env=make_env(cfg.env),
-                   policy=make_policy(cfg.policy, cfg.seed))
+                   policy=policy if policy is not None else make_policy(cfg.policy, cfg.seed))
 
 
 def _run_block(ks: list[int]) -> list[dict]:
@@ -187,9 +187,15 @@ def _run_block(ks: list[int]) -> list[dict]:
     return out
 
 
-def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
-    """Run every episode of ``cfg`` (in ``cfg.workers`` processes) and return ``{"meta", "episodes"}``."""
+def evaluate(cfg: EvalConfig, progress: bool = True, policy=None) -> dict:
+    """Run every episode of ``cfg`` (in ``cfg.workers`` processes) and return ``{"meta", "episodes"}``.
+
+    ``policy``: an already built :class:`trainers.policies.Policy` to score instead of building ``cfg.policy``
+    (which then only names it in the results), e.g. a model being trained; needs ``cfg.workers == 1``.
+    """
     cfg.validate()
+    if policy is not None and cfg.workers != 1:
+        raise ConfigError(f"workers: an in-memory policy runs in this process only (workers 1), got {cfg.workers}")
     source = TaskSource(cfg.tasks, cfg.real, cfg.num, cfg.seed, cfg.first_task)
     shard = parse_shard(cfg.shard)
     blocks = [list(range(b, min(b + BLOCK, len(source)))) for b in range(0, len(source), BLOCK)]
@@ -203,7 +209,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     import trainers.evaluate as mod
 
     if cfg.workers == 1:
-        mod._worker_setup(cfg)
+        mod._worker_setup(cfg, policy)
         for b in blocks:
             results.append(mod._run_block(b))
             bar.update(len(b))

@@ -40,7 +40,7 @@ import time
 from pathlib import Path
 
 from gizmo_gym.env_config import make_env
-from trainers import sft
+from trainers import heldout, sft
 from trainers.common import count_parameters, latest_checkpoint, print_config, run_cli, save_final, \
     set_torch_threads
 from trainers.config import ConfigError, load_config
@@ -87,6 +87,43 @@ def _sft_warm_start(cfg: GRPORunConfig) -> None:
     sft.train(sft_cfg)
 
 
+def _eval_config(cfg: GRPORunConfig):
+    """The held-out evaluation config; its env must show the rollout env's observation layout."""
+    from trainers.evaluate import EvalConfig
+
+    ev = load_config(cfg.eval_config, EvalConfig).validate()
+    a, b = ev.env.layout(), cfg.env.layout()
+    diff = sorted(k for k in a if a[k] != b.get(k))
+    if diff:
+        raise ConfigError(f"eval_config: {cfg.eval_config}: its env shows another observation layout than the "
+                          f"rollout env (" + "; ".join(f"env.{k}: {a[k]!r} vs {b.get(k)!r}" for k in diff) + ")")
+    return ev
+
+
+def _heldout_table(cfg: GRPORunConfig, ev, start: str, final: Path, curve, selection) -> dict:
+    """The final held-out table (noop, random, start, final, final blind), its plot and files."""
+    out = Path(cfg.output_dir) / "heldout"
+    policies = [("noop", "noop", False), ("random", "random", False), ("start", f"hf:{start}", False),
+                ("final", f"hf:{final}", False), ("final, images blanked", f"hf:{final}", True)]
+    rows = []
+    for name, policy, blank in policies:
+        row = heldout.score(ev, policy, out=out / name.replace(", ", "_").replace(" ", "_"), blank_images=blank)
+        rows.append({"name": name, **row})
+        print(f"== held-out {name}: reward {row['reward']:.3f} ± {row['reward_sd']:.3f} ({row['n']} tasks)")
+    table = {"eval_config": cfg.eval_config, "tasks": ev.tasks, "num": ev.num, "first_task": ev.first_task,
+             "start": start, "selection": selection, "rows": rows, "curve": curve.points if curve else []}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.json").write_text(json.dumps(table, indent=1, default=float))
+    md = heldout.table_markdown(rows)
+    (out / "table.md").write_text(md + "\n")
+    print(md)
+    if curve is not None and curve.points:
+        by = {r["name"]: r["reward"] for r in rows}
+        heldout.plot_curve(curve.points, {k: by[k] for k in ("noop", "random", "final, images blanked")},
+                           out / "curve.png", f"{Path(cfg.output_dir).name}: held-out reward ({ev.num} test tasks)")
+    return table
+
+
 def _mean(values: list[float]) -> float:
     return sum(values) / max(len(values), 1)
 
@@ -99,7 +136,20 @@ def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> d
     set_torch_threads(cfg.torch_threads)
     if model is None and cfg.init_sft_config and not Path(cfg.model).exists():
         _sft_warm_start(cfg)
-    trainer = build_trainer(cfg, model=model, processor=processor, env_factory=env_factory)
+    eval_cfg = _eval_config(cfg) if cfg.eval_config else None
+    start, selection = cfg.model, None
+    if cfg.init_select is not None and model is None:
+        start, selection = heldout.select_start(Path(cfg.model).parent, eval_cfg, cfg.init_select)
+        start = str(start)
+        print(f"== GRPO starts from {start} (validation reward nearest {cfg.init_select.target_reward})")
+        model, processor = load_model(start, cfg.dtype, cfg.attn_implementation), load_processor(start)
+    curve = None
+    if eval_cfg is not None and cfg.curve_every > 0:
+        proc = processor if processor is not None else load_processor(start)
+        curve = heldout.HeldOutCurve(eval_cfg, proc, cfg.num_iterations * cfg.optimizer_steps_per_epoch,
+                                     cfg.curve_every, cfg.max_new_tokens_per_turn)
+    trainer = build_trainer(cfg, model=model, processor=processor, env_factory=env_factory,
+                            callbacks=[curve.callback()] if curve is not None else None)
     n_train, _ = count_parameters(trainer.model)
     print(f"== trainers.grpo: {cfg.model} | trainable {n_train:,} parameters | "
           f"{cfg.prompts_per_iteration} prompts x K={cfg.num_generations} per iteration, {cfg.iterations} iterations")
@@ -126,6 +176,8 @@ def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> d
         "final_dir": str(final),
         "held_out_reward": {"tasks": len(held_out), "before": held_before, "after": held_after},
     }
+    if eval_cfg is not None:
+        summary["heldout"] = _heldout_table(cfg, eval_cfg, start, final, curve, selection)
     Path(cfg.output_dir).mkdir(parents=True, exist_ok=True)
     Path(cfg.output_dir, "metrics.json").write_text(json.dumps(summary, indent=2, default=float))
     its = trainer.iteration_log

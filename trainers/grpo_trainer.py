@@ -27,7 +27,9 @@ from trl.trainer.utils import pad
 
 from gizmo_gym.env_config import EnvConfig
 from trainers.common import FullWeightsResume, LoraSettings, has_accelerator
+from gizmo_gym.config import check_int, from_dict
 from trainers.config import ConfigError
+from trainers.heldout import InitSelection
 from trainers.generation import Generation, generate_turns, image_inputs
 from trainers.recipe import group_advantages, tis_weights
 from trainers.rollouts import Rollout, RolloutCollector, SampledGroups
@@ -139,6 +141,17 @@ class GRPORunConfig:
     init_sft_config: str | None = None
     """When ``model`` is a local path that does not exist yet, first run ``trainers.sft`` with this YAML (whose
     ``output_dir``/final must be ``model``); lets the CPU demo run from a fresh clone."""
+    init_select: InitSelection | None = None
+    """Start GRPO from the SFT checkpoint (``checkpoint-*`` or ``final`` beside ``model``) whose greedy reward on
+    validation tasks of ``eval_config``'s family is nearest ``target_reward`` (:class:`trainers.heldout.InitSelection`);
+    ``None`` starts from ``model``. Needs ``eval_config``."""
+    eval_config: str | None = None
+    """An evaluation YAML (``configs/eval/*.yaml``) naming the held-out test tasks: before and during training the
+    greedy held-out reward curve (``curve_every``), after it the table of noop, random, the start, the final
+    policy and the final policy with its images blanked, in ``output_dir/heldout/`` (table, plot, reports).
+    Its ``env`` must show the same observation layout as ``env`` (``EnvConfig.layout``)."""
+    curve_every: int = 1
+    """Held-out curve point every this many iterations (0: only the final table)."""
 
     def __post_init__(self):
         if self.system_prompt is not None and self.env.system_prompt not in (None, self.system_prompt):
@@ -146,6 +159,13 @@ class GRPORunConfig:
         if self.env.image_history is not None:
             raise ConfigError(f"env.image_history: {self.env.image_history}: GRPO rollouts keep every image of the "
                               f"episode (one token sequence per rollout); set it to null")
+        if isinstance(self.init_select, dict):
+            self.init_select = from_dict(InitSelection, self.init_select, prefix="init_select.")
+        if self.init_select is not None:
+            self.init_select.validate()
+            if self.eval_config is None:
+                raise ConfigError("init_select: needs eval_config (its task family gives the validation tasks)")
+        check_int("curve_every", self.curve_every, 0)
         if self.num_generations < 2:
             raise ConfigError("num_generations must be >= 2 (a group needs a ranking)")
         batch = self.prompts_per_iteration * self.num_generations

@@ -24,7 +24,7 @@ from trl import SFTConfig, SFTTrainer
 # trainers.grpo); importing them from here keeps working.
 from trainers.common import (FullWeightsResume, LoraSettings, apply_overrides, count_parameters, has_accelerator,
                              latest_checkpoint, print_config, run_cli, save_final, set_torch_threads)
-from trainers.config import ConfigError
+from trainers.config import ConfigError, load_config
 from trainers.warmup import ScriptedWarmup, scripted_warmup_dataset
 
 __all__ = ["GizmoSFTTrainer", "LoraSettings", "SFTRunConfig", "apply_overrides", "build_trainer", "latest_checkpoint",
@@ -62,6 +62,8 @@ class SFTRunConfig:
     since truncation cuts late turns and their images)."""
     weight_decay: float = 0.0
     """AdamW weight decay."""
+    adam_beta2: float = 0.999
+    """AdamW's second-moment decay (0.98 forgets the large early gradients of a random-init model sooner)."""
     max_grad_norm: float = 1.0
     """Gradient clipping norm."""
     logging_steps: int = 10
@@ -91,6 +93,9 @@ class SFTRunConfig:
     torch_threads: int | None = None
     """CPU threads for torch (``None``: torch's default). On a shared, oversubscribed CPU machine 1 thread was
     ~15x faster than 2 (OpenMP threads spin-waiting for each other); see docs/training.md."""
+    data_config: str | None = None
+    """An ``expert.generate`` YAML (``configs/data/*.yaml``): before training, generate ``dataset`` from it when
+    it is missing or incomplete (an interrupted set resumes; a set written with another config is refused)."""
     scripted_warmup: ScriptedWarmup | None = None
     """CPU demo only: when ``dataset`` does not exist, record this scripted warm-up set from the env into it
     (:mod:`trainers.warmup`); real runs point ``dataset`` at ``expert.generate`` output instead."""
@@ -158,6 +163,7 @@ def build_trainer(cfg: SFTRunConfig, train_dataset=None, model=None, processor=N
         per_device_train_batch_size=cfg.per_device_train_batch_size,
         gradient_accumulation_steps=cfg.gradient_accumulation_steps,
         weight_decay=cfg.weight_decay,
+        adam_beta2=cfg.adam_beta2,
         max_grad_norm=cfg.max_grad_norm,
         logging_steps=cfg.logging_steps,
         save_steps=cfg.save_steps,
@@ -186,6 +192,12 @@ def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
     if train_dataset is None and cfg.scripted_warmup is not None and not Path(cfg.dataset).exists():
         print(f"== recording {cfg.scripted_warmup.episodes} scripted warm-up episodes into {cfg.dataset}")
         scripted_warmup_dataset(cfg.scripted_warmup).save_to_disk(cfg.dataset)
+    if train_dataset is None and cfg.data_config is not None:
+        from expert.data_config import DataConfig
+        from expert.generate import generate
+
+        print(f"== expert data: {cfg.data_config} -> {cfg.dataset}")
+        generate(load_config(cfg.data_config, DataConfig), cfg.dataset)
     trainer = build_trainer(cfg, train_dataset=train_dataset)
     n_train, n_total = count_parameters(trainer.model)
     print(f"== trainers.sft: {cfg.model} | trainable {n_train:,} / {n_total:,} parameters "

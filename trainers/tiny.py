@@ -254,6 +254,15 @@ def build_tiny_vlm(out_dir: str | Path, seed: int = 0, image_size: int = 112, ov
     return out
 
 
+def built_image_size(out_dir: str | Path) -> int:
+    """The image side the processor saved in ``out_dir`` resizes to (its ``longest_edge`` pixel bound)."""
+    import json
+
+    cfg = json.loads((Path(out_dir) / "processor_config.json").read_text())
+    size = cfg.get("image_processor", cfg).get("size", {})
+    return int(round(size["longest_edge"] ** 0.5))
+
+
 def main(argv: list[str] | None = None) -> None:
     """CLI: ``python -m trainers.tiny --out DIR [--seed S] [--image-size PX] [--overwrite]``."""
     ap = argparse.ArgumentParser(prog="python -m trainers.tiny", description=__doc__.splitlines()[0])

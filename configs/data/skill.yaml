@@ -4,8 +4,10 @@
 # target's own points in white (cloud: target, cloud_color), no asset surface, no gizmo, no captions; the box
 # outline stays.
 num: 600
-seed: 1                   # conversation i uses task seed 1_000_003 + i; evaluation uses task seeds 0, 1, ...
-env:                      # the env's options (gizmo_gym.env_config.EnvConfig; docs/env.md)
+seed: 1                   # conversation i uses task seed 1_000_003 + i; the test tasks are seeds 0, 1, ...
+env:                      # the env's options (gizmo_gym.env_config.EnvConfig; docs/env.md); the same layout in
+                          # configs/sft/skill.yaml's data, configs/grpo/skill.yaml and configs/eval/skill.yaml
+  system_prompt: "Align the asset. Reply with one action tag: update_pose, switch_obs, permute_axis or stop."
   task_config: configs/tasks/skill.yaml
   image_size: 56
   max_turns: 2

@@ -1,0 +1,52 @@
+# The skill demo (docs/training.md "A skill from pixels"), one command from a fresh clone:
+#   python -m trainers.grpo --config configs/grpo/skill.yaml
+# 1. expert data (configs/data/skill.yaml) and SFT (configs/sft/skill.yaml) when runs/skill/sft/final is missing;
+# 2. GRPO starts from the SFT checkpoint whose greedy reward on 32 validation tasks is nearest init_select's
+#    target (partial skill, so that GRPO has something to add);
+# 3. held-out test tasks (configs/eval/skill.yaml): reward curve per iteration, then the table of noop, random,
+#    the start, the final policy and the final policy with its images blanked, in runs/skill/grpo/heldout/.
+model: runs/skill/sft/final
+init_sft_config: configs/sft/skill.yaml
+init_select:
+  target_reward: 0.8      # between the blind policy (~0.56: right sign half the time) and the expert (1.125)
+  tasks: 32
+  first_task: 900000
+eval_config: configs/eval/skill.yaml
+curve_every: 2
+output_dir: runs/skill/grpo
+env:                      # the observation layout of configs/data/skill.yaml
+  task_config: configs/tasks/skill.yaml
+  initializer: null       # each task's own x0 (the yaw initializer of the task config)
+  exclude_symmetric: false
+  system_prompt: "Align the asset. Reply with one action tag: update_pose, switch_obs, permute_axis or stop."
+  image_size: 56
+  max_turns: 2
+  num_views: 1
+  ortho: true
+  ortho_axes: [z]
+  overlay_asset: false
+  overlay_gizmo: false
+  captions: false
+  cloud: target
+  cloud_color: [255, 255, 255]
+iterations: 16
+eval_tasks: 0
+prompts_per_iteration: 4
+num_generations: 8
+temperature: 0.7
+max_new_tokens_per_turn: 32
+max_completion_length: 256
+max_sampling_rounds: 3
+num_iterations: 2
+optimizer_steps_per_epoch: 1
+per_device_train_batch_size: 8
+learning_rate: 1.0e-4
+epsilon: 0.2
+epsilon_high: 0.28
+delta: 3.0
+tis: true
+tis_clip: 2.0
+save_steps: 1000
+resume: false
+seed: 0
+torch_threads: 1

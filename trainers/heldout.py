@@ -1,0 +1,250 @@
+"""Held-out measurement around a GRPO run: the start checkpoint picked on validation tasks, the table of the
+trivial policies and the run's own checkpoints on test tasks, and the held-out reward curve with its plot.
+
+Three disjoint task splits of one task family (``configs/eval/*.yaml`` names the family and the test tasks):
+
+- **training**: the SFT data (``expert.generate``, task seeds ``seed * 1_000_003 + i``) and the GRPO rollouts
+  (the seed streams of :mod:`trainers.rollouts`);
+- **validation**: ``InitSelection.tasks`` tasks from ``InitSelection.first_task`` (default 900,000): only for
+  picking the SFT checkpoint GRPO starts from;
+- **test**: the eval config's ``num`` tasks from its ``first_task`` (default 0): the curve and the final table.
+
+Every policy is scored by :func:`trainers.evaluate.evaluate` (greedy decoding for ``hf:`` checkpoints), so a row
+here is the row ``python -m trainers.evaluate`` prints for the same policy and tasks. The blind control is the
+same checkpoint with every image replaced by a constant grey image (``--blank-images``).
+
+``python -m trainers.heldout --combine RUN_DIR ...`` prints the mean ± sd over several runs (training seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from gizmo_gym.config import check_int, check_real
+from gizmo_gym.errors import ConfigError, GizmoError
+from trainers.evaluate import EvalConfig, evaluate, write_outputs
+
+__all__ = ["InitSelection", "ROWS", "score", "sft_checkpoints", "select_start", "HeldOutCurve", "plot_curve",
+           "table_markdown", "combine_runs", "main"]
+
+#: The rows of the final table, in order (``start`` / ``final`` are the run's checkpoints).
+ROWS = ("noop", "random", "start", "final", "final, images blanked")
+
+
+@dataclass
+class InitSelection:
+    """How GRPO picks its start among the SFT run's checkpoints, on validation tasks (never the test tasks)."""
+
+    target_reward: float
+    """Pick the checkpoint whose validation reward is nearest this: between the blind policy's and the
+    expert's for a start with partial skill (something left for GRPO to add); the expert's reward picks the
+    best checkpoint."""
+    tasks: int = 32
+    """Validation tasks."""
+    first_task: int = 900_000
+    """Index (generated: task seed) of the first validation task; far from the test tasks ``0 .. num - 1`` and
+    from the training streams."""
+
+    def validate(self) -> "InitSelection":
+        check_real("init_select.target_reward", self.target_reward, -10.0, 10.0)
+        check_int("init_select.tasks", self.tasks, 1, 100_000)
+        check_int("init_select.first_task", self.first_task, 0, 2**31 - 2)
+        return self
+
+
+def _reward_stats(episodes: list[dict]) -> dict:
+    r = [float(e["reward"]) for e in episodes]
+    n = len(r)
+    mean = sum(r) / n if n else float("nan")
+    sd = math.sqrt(sum((x - mean) ** 2 for x in r) / (n - 1)) if n > 1 else 0.0
+    valid = sum(e["invalid_actions"] == 0 for e in episodes) / n if n else float("nan")
+    return {"reward": mean, "reward_sd": sd, "sem": sd / math.sqrt(n) if n else float("nan"), "n": n,
+            "valid_rate": valid, "stop_rate": sum(e["stopped"] for e in episodes) / n if n else float("nan")}
+
+
+def score(cfg: EvalConfig, policy: str, *, out: str | Path | None = None, blank_images: bool = False,
+          model_policy=None, progress: bool = False) -> dict:
+    """Evaluate one policy on ``cfg``'s tasks; write its outputs to ``out`` (if given); return its reward stats.
+
+    Args:
+        cfg: the evaluation config (tasks, env, initializers).
+        policy: a policy name (``noop``, ``random``, ``hf:DIR``, ...), or the label of ``model_policy``.
+        blank_images: the blind control (every image a constant grey image).
+        model_policy: an already built policy (e.g. the model being trained) to score under that label.
+    """
+    run = dataclasses.replace(cfg, policy=policy, blank_images=blank_images, workers=1 if model_policy is not None
+                              else cfg.workers)
+    result = evaluate(run, progress=progress, policy=model_policy)
+    if out is not None:
+        write_outputs(result, out, report=model_policy is None)
+    return {"policy": result["meta"]["policy"], **_reward_stats(result["episodes"])}
+
+
+def sft_checkpoints(sft_dir: str | Path) -> list[Path]:
+    """The SFT run's ``checkpoint-N`` directories by step, then ``final`` (those that exist)."""
+    d = Path(sft_dir)
+    cks = sorted((p for p in d.glob("checkpoint-*") if p.name.split("-")[-1].isdigit()),
+                 key=lambda p: int(p.name.split("-")[-1]))
+    return cks + ([d / "final"] if (d / "final").is_dir() else [])
+
+
+def select_start(sft_dir: str | Path, cfg: EvalConfig, sel: InitSelection) -> tuple[Path, list[dict]]:
+    """Score every SFT checkpoint on the validation tasks; return the one nearest ``sel.target_reward`` (ties:
+    the earlier one) and every checkpoint's row."""
+    sel.validate()
+    cks = sft_checkpoints(sft_dir)
+    if not cks:
+        raise ConfigError(f"init_select: no checkpoint-* or final/ in {sft_dir} to choose from")
+    val = dataclasses.replace(cfg, num=sel.tasks, first_task=sel.first_task)
+    rows = []
+    for ck in cks:
+        row = score(val, f"hf:{ck}")
+        rows.append({"checkpoint": str(ck), **row})
+        print(f"== validation ({sel.tasks} tasks from {sel.first_task}): {ck.name}: reward {row['reward']:.3f}, "
+              f"valid {row['valid_rate']:.2f}")
+    best = min(range(len(rows)), key=lambda i: (abs(rows[i]["reward"] - sel.target_reward), i))
+    return Path(rows[best]["checkpoint"]), rows
+
+
+class HeldOutCurve:
+    """Greedy held-out reward of the model being trained, every ``every`` GRPO iterations (and before the
+    first): a ``transformers.TrainerCallback`` built by :meth:`callback`."""
+
+    def __init__(self, cfg: EvalConfig, processor, steps_per_iteration: int, every: int, max_new_tokens: int):
+        self.cfg, self.processor = cfg, processor
+        self.steps_per_iteration, self.every, self.max_new_tokens = steps_per_iteration, every, max_new_tokens
+        self.points: list[dict] = []
+
+    def measure(self, model, iteration: int) -> dict:
+        from trainers.policies import VLMPolicy
+
+        was_training = model.training
+        model.eval()
+        try:
+            row = score(self.cfg, "hf:<training>", model_policy=VLMPolicy(model, self.processor,
+                                                                         max_new_tokens=self.max_new_tokens))
+        finally:
+            model.train(was_training)
+        point = {"iteration": iteration, **row}
+        self.points.append(point)
+        print(f"== held-out ({row['n']} tasks) after iteration {iteration}: reward {row['reward']:.3f}")
+        return point
+
+    def callback(self):
+        from transformers import TrainerCallback
+
+        curve = self
+
+        class _Callback(TrainerCallback):
+            def on_train_begin(self, args, state, control, model=None, **kw):
+                if not curve.points and state.global_step == 0:
+                    curve.measure(model, 0)
+
+            def on_step_end(self, args, state, control, model=None, **kw):
+                if state.global_step % curve.steps_per_iteration == 0:
+                    it = state.global_step // curve.steps_per_iteration
+                    if it % curve.every == 0 or state.global_step >= state.max_steps:
+                        curve.measure(model, it)
+
+        return _Callback()
+
+
+def plot_curve(points: list[dict], baselines: dict[str, float], path: str | Path, title: str) -> Path:
+    """PNG of held-out reward per iteration (± s.e.m.), with the baselines as horizontal lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    xs = [p["iteration"] for p in points]
+    ys = [p["reward"] for p in points]
+    ax.errorbar(xs, ys, yerr=[p["sem"] for p in points], marker="o", capsize=3, label="GRPO policy (greedy)")
+    styles = iter(["--", ":", "-.", (0, (5, 1)), (0, (1, 3))])
+    for name, value in baselines.items():
+        ax.axhline(value, linestyle=next(styles, "--"), color="gray", linewidth=1)
+        ax.annotate(f"{name} {value:.2f}", (xs[-1] if xs else 0, value), fontsize=8, color="dimgray",
+                    xytext=(3, 2), textcoords="offset points", ha="right")
+    ax.set_xlabel("GRPO iteration")
+    ax.set_ylabel("held-out mean reward")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def table_markdown(rows: list[dict]) -> str:
+    """The held-out table: one row per policy (reward mean ± sd over tasks, valid and stop rates)."""
+    lines = ["| policy | held-out reward | ± sd | valid | stop | tasks |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['name']} (`{r['policy']}`) | {r['reward']:.3f} | {r['reward_sd']:.3f} | "
+                     f"{100 * r['valid_rate']:.0f}% | {100 * r['stop_rate']:.0f}% | {r['n']} |")
+    return "\n".join(lines)
+
+
+def combine_runs(run_dirs: list[str | Path]) -> tuple[str, dict]:
+    """Mean ± sd over runs (e.g. training seeds) of each row of their ``heldout/table.json``, and the GRPO gain."""
+    tables = []
+    for d in run_dirs:
+        p = Path(d) / "heldout" / "table.json"
+        try:
+            tables.append(json.loads(p.read_text()))
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"combine: {p}: missing or not valid JSON ({type(e).__name__}); is {d} the output_dir "
+                              f"of a GRPO run with eval_config?") from None
+    names = [r["name"] for r in tables[0]["rows"]]
+    stats = {}
+    for name in names + ["final - start", "final - noop", "final - blanked"]:
+        vals = []
+        for t in tables:
+            by = {r["name"]: r["reward"] for r in t["rows"]}
+            if name == "final - start":
+                vals.append(by["final"] - by["start"])
+            elif name == "final - noop":
+                vals.append(by["final"] - by["noop"])
+            elif name == "final - blanked":
+                vals.append(by["final"] - by["final, images blanked"])
+            else:
+                vals.append(by[name])
+        m = sum(vals) / len(vals)
+        sd = math.sqrt(sum((v - m) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else 0.0
+        stats[name] = {"mean": m, "sd": sd, "runs": vals}
+    lines = [f"Held-out reward over {len(tables)} run(s): mean ± sd (per run)", "",
+             "| row | mean ± sd | runs |", "|---|---|---|"]
+    for name, s in stats.items():
+        lines.append(f"| {name} | {s['mean']:.3f} ± {s['sd']:.3f} | {', '.join(f'{v:.3f}' for v in s['runs'])} |")
+    return "\n".join(lines), stats
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m trainers.heldout",
+                                description="Mean ± sd of the held-out tables of several GRPO runs")
+    p.add_argument("--combine", nargs="+", required=True, help="output_dir of each run (its heldout/table.json)")
+    p.add_argument("--out", default=None, help="also write the Markdown table (and a .json beside it) here")
+    a = p.parse_args(argv)
+    try:
+        text, stats = combine_runs(a.combine)
+    except (GizmoError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(text)
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(text + "\n")
+        Path(a.out).with_suffix(".json").write_text(json.dumps({"runs": a.combine, "rows": stats}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
