@@ -232,7 +232,7 @@ def generate(cfg: DataConfig, out: str | os.PathLike, *, shard_spec: tuple[int, 
             for rec in m["shards"].values():
                 covered.update(range(rec["start"], rec["stop"]))
             m.update({
-                "config": dataclasses.asdict(cfg), "conversations": len(covered), "num_shards": -(-cfg.num // cfg.shard_size),
+                "config": dataclasses.asdict(cfg), "layout": cfg.env.layout(), "conversations": len(covered), "num_shards": -(-cfg.num // cfg.shard_size),
                 "shards_written_now": len(todo), "conversations_now": done_convs, "wall_s": wall, "worker_seconds": timings,
                 "conversations_per_minute": 60.0 * done_convs / wall if wall > 0 and done_convs else None,
             })

@@ -45,6 +45,7 @@ from trainers.common import count_parameters, latest_checkpoint, print_config, r
     set_torch_threads
 from trainers.config import ConfigError, load_config
 from trainers.grpo_trainer import GizmoGRPOTrainer, GRPORunConfig, RolloutEnvConfig, env_final_reward, grpo_args
+from trainers.layout import check_start_layout
 from trainers.models import load_model, load_processor
 from trainers.rollouts import HELD_OUT_SEED_BASE, dataset_task_seeds, held_out_seeds
 
@@ -143,6 +144,8 @@ def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> d
         start = str(start)
         print(f"== GRPO starts from {start} (validation reward nearest {cfg.init_select.target_reward})")
         model, processor = load_model(start, cfg.dtype, cfg.attn_implementation), load_processor(start)
+    if model is None:
+        check_start_layout(cfg.env, start, cfg.allow_layout_mismatch)
     curve = None
     if eval_cfg is not None and cfg.curve_every > 0:
         proc = processor if processor is not None else load_processor(start)

@@ -150,6 +150,9 @@ class GRPORunConfig:
     greedy held-out reward curve (``curve_every``), after it the table of noop, random, the start, the final
     policy and the final policy with its images blanked, in ``output_dir/heldout/`` (table, plot, reports).
     Its ``env`` must show the same observation layout as ``env`` (``EnvConfig.layout``)."""
+    allow_layout_mismatch: bool = False
+    """Start even when the start checkpoint's SFT data showed another observation layout than ``env``
+    (``trainers.layout``; a warning instead of the error)."""
     curve_every: int = 1
     """Held-out curve point every this many iterations (0: only the final table)."""
 

@@ -14,6 +14,7 @@ Phases, in order: config → model + processor → dataset → trainer → train
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -198,6 +199,10 @@ def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
 
         print(f"== expert data: {cfg.data_config} -> {cfg.dataset}")
         generate(load_config(cfg.data_config, DataConfig), cfg.dataset)
+    if train_dataset is None:  # what the policy is taught to see, for trainers.grpo's start check
+        from trainers.layout import write_data_layout
+
+        write_data_layout(cfg, cfg.output_dir)
     trainer = build_trainer(cfg, train_dataset=train_dataset)
     n_train, n_total = count_parameters(trainer.model)
     print(f"== trainers.sft: {cfg.model} | trainable {n_train:,} / {n_total:,} parameters "
@@ -208,6 +213,8 @@ def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
         print(f"== resuming from {resume}")
     result = trainer.train(resume_from_checkpoint=resume)
     final = save_final(trainer, cfg.output_dir)
+    if Path(cfg.output_dir, "data_layout.json").is_file():
+        shutil.copy(Path(cfg.output_dir, "data_layout.json"), final / "data_layout.json")
     history = trainer.state.log_history
     summary = {
         "global_step": trainer.state.global_step,
