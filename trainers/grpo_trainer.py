@@ -12,6 +12,14 @@
 
 The loss itself is TRL's (``loss_type="dapo"``, ``epsilon`` / ``epsilon_high`` clip-higher, ``delta`` dual
 clip, ``beta=0``), configured by :func:`grpo_args`. Used by the driver :mod:`trainers.grpo`.
+
+More than one process: ``prompts_per_iteration`` and ``num_generations`` describe the whole job. Each of the W
+processes rolls out ``prompts_per_iteration / W`` whole groups (:meth:`GRPORunConfig.rank_batch`): TRL's
+``RepeatSampler`` repeats each task K times in a row and the data loader hands process ``r`` the ``r``-th
+contiguous slice of ``prompts_per_iteration x K`` rows, so a group never spans processes, its advantage is
+computed where it was sampled, and no two processes roll out the same task. Refills come from each process's
+share of the refill stream; the logged metrics are reduced over all processes (``iteration_log`` also keeps
+each process's own numbers under ``ranks``).
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ import time
 from dataclasses import dataclass, field
 
 import torch
+from accelerate.utils import gather_object
 from trl import GRPOConfig, GRPOTrainer
 from trl.models import unwrap_model_for_generation
 from trl.trainer.utils import pad
@@ -33,8 +42,9 @@ from trainers.heldout import InitSelection
 from trainers.generation import Generation, generate_turns, image_inputs
 from trainers.recipe import group_advantages, tis_weights
 from trainers.rollouts import Rollout, RolloutCollector, SampledGroups
+from trainers.sft import world_size as job_world_size
 
-__all__ = ["GRPORunConfig", "GizmoGRPOTrainer", "RolloutEnvConfig", "env_final_reward", "grpo_args"]
+__all__ = ["GRPORunConfig", "GizmoGRPOTrainer", "RankBatch", "RolloutEnvConfig", "env_final_reward", "grpo_args"]
 
 
 @dataclass(frozen=True)
@@ -67,9 +77,11 @@ class GRPORunConfig:
     iterations: int = 100
     """Collected batches to train on."""
     prompts_per_iteration: int = 40
-    """Groups (tasks) per collected batch (paper: >= 40)."""
+    """Groups (tasks) per collected batch over all processes (paper: >= 40); each of W processes rolls out
+    ``prompts_per_iteration / W`` of them, so it must be a multiple of W."""
     num_generations: int = 8
-    """K rollouts per task (paper: 8, so >= 320 trajectories per iteration)."""
+    """K rollouts per task (paper: 8, so >= 320 trajectories per iteration); a group's K rollouts run on one
+    process."""
     temperature: float = 0.7
     """Sampling temperature of the rollouts."""
     top_p: float = 1.0
@@ -86,7 +98,7 @@ class GRPORunConfig:
     optimizer_steps_per_epoch: int = 1
     """Optimizer steps per epoch over the batch (mini-batches)."""
     per_device_train_batch_size: int = 8
-    """Rollouts per forward/backward micro-batch."""
+    """Rollouts per forward/backward micro-batch on each process."""
     learning_rate: float = 1e-6
     """Learning rate (constant after warm-up by default)."""
     lr_scheduler_type: str = "constant"
@@ -171,19 +183,38 @@ class GRPORunConfig:
         check_int("curve_every", self.curve_every, 0)
         if self.num_generations < 2:
             raise ConfigError("num_generations must be >= 2 (a group needs a ranking)")
-        batch = self.prompts_per_iteration * self.num_generations
-        if batch % self.per_device_train_batch_size:
-            raise ConfigError(f"prompts_per_iteration * num_generations = {batch} must be a multiple of "
-                              f"per_device_train_batch_size = {self.per_device_train_batch_size}")
-        micro = batch // self.per_device_train_batch_size
+        for name in ("prompts_per_iteration", "per_device_train_batch_size", "optimizer_steps_per_epoch"):
+            check_int(name, getattr(self, name), 1)
+        self.rank_batch(1)  # more processes only add conditions (checked again by grpo_args)
+
+    def rank_batch(self, world_size: int) -> "RankBatch":
+        """What each of ``world_size`` processes does with one collected batch (:class:`RankBatch`).
+
+        Raises:
+            ConfigError: the groups, micro-batches or optimizer steps do not divide evenly over the processes.
+        """
+        P, K, W = self.prompts_per_iteration, self.num_generations, world_size
+        if P % W:
+            raise ConfigError(f"prompts_per_iteration {P} does not divide over {W} processes (each rolls out whole "
+                              f"groups of num_generations {K}): use a multiple of {W}")
+        rollouts = P // W * K
+        where = f" on each of {W} processes" if W > 1 else ""
+        if rollouts % self.per_device_train_batch_size:
+            raise ConfigError(f"prompts_per_iteration * num_generations = {rollouts} rollouts{where} must be a "
+                              f"multiple of per_device_train_batch_size = {self.per_device_train_batch_size}")
+        micro = rollouts // self.per_device_train_batch_size
         if micro % self.optimizer_steps_per_epoch:
-            raise ConfigError(f"{micro} micro-batches per epoch do not split into {self.optimizer_steps_per_epoch} "
-                              f"optimizer steps")
+            raise ConfigError(f"{micro} micro-batches per epoch{where} do not split into "
+                              f"{self.optimizer_steps_per_epoch} optimizer steps")
+        return RankBatch(world_size=W, prompts=P // W, rollouts=rollouts, steps_per_generation=micro,
+                         gradient_accumulation_steps=micro // self.optimizer_steps_per_epoch,
+                         generation_batch_size=P * K)
 
     @property
     def steps_per_generation(self) -> int:
-        """Micro-batches in one epoch over a collected batch."""
-        return self.prompts_per_iteration * self.num_generations // self.per_device_train_batch_size
+        """Micro-batches in one epoch over a collected batch on each process of this job
+        (:func:`trainers.sft.world_size`)."""
+        return self.rank_batch(job_world_size()).steps_per_generation
 
     @property
     def max_steps(self) -> int:
@@ -191,13 +222,35 @@ class GRPORunConfig:
         return self.iterations * self.num_iterations * self.optimizer_steps_per_epoch
 
 
-def grpo_args(cfg: GRPORunConfig) -> GRPOConfig:
-    """TRL's ``GRPOConfig`` for a run: the recipe's fixed choices plus the config's values."""
+@dataclass(frozen=True)
+class RankBatch:
+    """One collected batch as each process of a job sees it (:meth:`GRPORunConfig.rank_batch`)."""
+
+    world_size: int
+    """Processes W."""
+    prompts: int
+    """Groups this process rolls out: ``prompts_per_iteration / W``."""
+    rollouts: int
+    """Its rollouts, ``prompts x K``: TRL's per-process generation batch (the ``inputs`` rows)."""
+    steps_per_generation: int
+    """Its micro-batches of ``per_device_train_batch_size`` in one epoch over the batch."""
+    gradient_accumulation_steps: int
+    """Micro-batches per optimizer step: ``steps_per_generation / optimizer_steps_per_epoch``."""
+    generation_batch_size: int
+    """TRL's ``generation_batch_size`` (``per_device_train_batch_size x W x steps_per_generation``): all
+    processes' rollouts, ``prompts_per_iteration x K`` for any W."""
+
+
+def grpo_args(cfg: GRPORunConfig, world_size: int | None = None) -> GRPOConfig:
+    """TRL's ``GRPOConfig`` for a run on ``world_size`` processes (``None``: this job's,
+    :func:`trainers.sft.world_size`): the recipe's fixed choices plus the config's values, with the batch
+    split over the processes by :meth:`GRPORunConfig.rank_batch`."""
+    rb = cfg.rank_batch(job_world_size() if world_size is None else world_size)
     return GRPOConfig(
         output_dir=cfg.output_dir,
         per_device_train_batch_size=cfg.per_device_train_batch_size,
-        steps_per_generation=cfg.steps_per_generation,
-        gradient_accumulation_steps=cfg.steps_per_generation // cfg.optimizer_steps_per_epoch,
+        steps_per_generation=rb.steps_per_generation,
+        gradient_accumulation_steps=rb.gradient_accumulation_steps,
         num_generations=cfg.num_generations,
         num_iterations=cfg.num_iterations,
         max_steps=cfg.max_steps,
@@ -252,22 +305,48 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
     def __init__(self, *args, env_factory, run: GRPORunConfig, **kwargs):
         super().__init__(*args, **kwargs)
         self.run = run
+        acc = self.accelerator
+        self.rank_batch = run.rank_batch(acc.num_processes)
+        """This process's share of a collected batch."""
+        if self.args.generation_batch_size != self.rank_batch.generation_batch_size:
+            raise ConfigError(f"TRL's generation batch is {self.args.generation_batch_size} rollouts on "
+                              f"{acc.num_processes} processes, but prompts_per_iteration x num_generations = "
+                              f"{self.rank_batch.generation_batch_size}: build args with grpo_args(cfg) in this job")
+        from transformers.integrations import is_deepspeed_zero3_enabled
+
+        # samplers that gather across processes need a call on every process, also one with no rollouts left
+        self._collective_sampler = acc.num_processes > 1 and (
+            (self.use_vllm and (self.args.vllm_mode == "server" or self.args.vllm_tensor_parallel_size > 1))
+            or (not self.use_vllm and is_deepspeed_zero3_enabled()))
         self.collector = RolloutCollector(
             env_factory, self.processing_class, self._generate_turn, group_size=self.num_generations,
             max_new_tokens_per_turn=run.max_new_tokens_per_turn, max_completion_length=run.max_completion_length,
-            system_prompt=run.system_prompt, seed=run.seed)
+            system_prompt=run.system_prompt, seed=run.seed, rank=acc.process_index, world_size=acc.num_processes,
+            any_rank=self._any_rank if acc.num_processes > 1 else None)
         self._tis_local = run.tis and not self.use_vllm
         self._gen_image_cache: dict = {}  # pixel rows per image object, shared by generation and the forward
         self.iteration_log: list[dict] = []
 
     # ------------------------------------------------------------------------------------------- sampling
+    def _any_rank(self, flag: bool) -> bool:
+        """Whether ``flag`` is true on any process (a collective: every process calls it at the same point)."""
+        t = torch.tensor([1.0 if flag else 0.0], device=self.accelerator.device)
+        return bool(self.accelerator.reduce(t, reduction="sum").item() > 0)
+
     def _generate_turn(self, rollouts: list[Rollout]) -> list[Generation]:
-        """One new turn for each rollout, with the sampler's log-probs (vLLM, or ``generate`` on the model)."""
+        """One new turn for each rollout, with the sampler's log-probs (vLLM, or ``generate`` on the model).
+
+        Every process calls it equally often (:class:`~trainers.rollouts.RolloutCollector` keeps them in
+        lock-step); with no rollouts it returns ``[]``, after taking part in a sampler that gathers across
+        processes (vLLM server mode or tensor parallelism: an empty request; ZeRO-3: a discarded one-token turn).
+        """
         cap = self.run.max_new_tokens_per_turn
         if self.use_vllm:
             if self.state.global_step != self._last_loaded_step:
                 self.vllm_generation.sync_weights()
                 self._last_loaded_step = self.state.global_step
+            if not rollouts and not self._collective_sampler:
+                return []
             _, ids, logps, _, _ = self.vllm_generation.generate(
                 prompts=[r.ids for r in rollouts], images=[r.images or None for r in rollouts], num_generations=1)
             tok = self.processing_class.tokenizer
@@ -278,17 +357,21 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
                 out.append(Generation(seq, lp, tok.decode(seq, skip_special_tokens=True),
                                       bool(seq) and seq[-1] in self.eos_token_ids))
             return out
+        if not rollouts and not self._collective_sampler:
+            return []
+        contexts, images = [r.ids for r in rollouts], [r.images for r in rollouts]
+        if not rollouts:  # ZeRO-3: generate (synced across processes) on a placeholder, then drop it
+            contexts, images, cap = [[self.processing_class.tokenizer.pad_token_id]], [[]], 1
         config = copy.deepcopy(self.generation_config)
         config.max_new_tokens = cap
         with unwrap_model_for_generation(self.model_wrapped, self.accelerator,
                                          gather_deepspeed3_params=self.args.ds3_gather_for_generation,
                                          generation_kwargs=self.generation_kwargs) as model:
             model.eval()
-            gens = generate_turns(model, self.processing_class, [r.ids for r in rollouts],
-                                  [r.images for r in rollouts], cap, generation_config=config,
+            gens = generate_turns(model, self.processing_class, contexts, images, cap, generation_config=config,
                                   image_cache=self._gen_image_cache)
             model.train()
-        return gens
+        return gens if rollouts else []
 
     def sample_rewards(self, seeds: list[int]) -> list[float]:
         """Roll out K episodes of each task seed with the current policy (no training) and return their final
@@ -300,9 +383,14 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
     def _generate_and_score_completions(self, inputs):
         mode = "train" if self.model.training else "eval"  # read before the rollouts switch the model's mode
         K = self.num_generations
+        if mode == "train" and len(inputs) != self.rank_batch.rollouts:
+            raise ConfigError(f"this process got {len(inputs)} rows, not its {self.rank_batch.prompts} groups x K={K}")
         if len(inputs) % K:
             raise ConfigError(f"a generation batch of {len(inputs)} rows does not split into groups of {K}")
         seeds = [int(inputs[g * K]["task_seed"]) for g in range(len(inputs) // K)]
+        if any(int(row["task_seed"]) != seeds[i // K] for i, row in enumerate(inputs)):
+            raise ConfigError(f"the rows of a group of {K} hold different tasks: "
+                              f"{[int(row['task_seed']) for row in inputs]}")
         t0 = time.perf_counter()
         self._gen_image_cache = {}
         sampled = self.collector.sample_groups(seeds, self.run.max_sampling_rounds)
@@ -313,7 +401,7 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
         t_old = time.perf_counter() - t1
         if old_logps is not None:
             batch["old_per_token_logps"] = old_logps
-        self._log_iteration(mode, sampled, batch, t_rollout, t_old)
+        self._log_iteration(mode, seeds, sampled, batch, t_rollout, t_old)
         return batch
 
     def _batch_tensors(self, sampled: SampledGroups) -> dict:
@@ -343,7 +431,8 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
             "completion_mask": completion_mask,
             "tool_mask": tool_mask,
             "advantages": advantages.to(device),
-            "num_items_in_batch": (completion_mask * tool_mask).sum(),
+            # all processes' action tokens: TRL's dapo loss divides by it / num_processes, DDP averages
+            "num_items_in_batch": self.accelerator.gather((completion_mask * tool_mask).sum()).sum(),
             "sampling_per_token_logps": padded([torch.tensor(r.logps, dtype=torch.float32) for r in flat], 0.0,
                                                "right"),
             "pixel_values": pixel_values.to(device),
@@ -368,43 +457,73 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
                 mm_token_type_ids=batch["mm_token_type_ids"])
         return logps
 
-    def _log_iteration(self, mode: str, sampled: SampledGroups, batch: dict, t_rollout: float, t_old: float):
-        """TRL metrics (``dynamic_sampling/*``, ``rollout/*``, ``tis/*``, ``time/*``) and one ``iteration_log`` row."""
+    def _log_iteration(self, mode: str, seeds: list[int], sampled: SampledGroups, batch: dict, t_rollout: float,
+                       t_old: float):
+        """TRL metrics (``dynamic_sampling/*``, ``rollout/*``, ``tis/*``, ``time/*``) and one ``iteration_log`` row,
+        both over all processes and the same on each: counts (groups sampled, rejections, unfilled groups) are
+        summed, means and ``reward_std`` are over all their rollouts (``tis/*``: action tokens), ``rounds`` and
+        ``time/*`` are the largest process's. The row's ``ranks`` keeps each process's own numbers."""
         flat = [r for g in sampled.groups for r in g]
-        rewards = torch.tensor([r.reward for r in flat], dtype=torch.float32)
         loss_mask = batch["completion_mask"] * batch["tool_mask"]
-        n = len(flat)
-        m = self._metrics[mode]
-        m["reward"].append(rewards.mean().item())
-        m["reward_std"].append(rewards.std().item())
-        m["dynamic_sampling/groups_sampled"].append(float(sampled.sampled))
-        m["dynamic_sampling/rejected_same_level"].append(float(sampled.rejected["same_level"]))
-        m["dynamic_sampling/rejected_incomplete"].append(float(sampled.rejected["incomplete"]))
-        m["dynamic_sampling/rounds"].append(float(sampled.rounds))
-        m["dynamic_sampling/unfilled_groups"].append(float(sampled.unfilled))
-        m["rollout/reward_all_sampled"].append(sum(sampled.all_rewards) / max(len(sampled.all_rewards), 1))
-        m["rollout/turns_mean"].append(sum(r.turns for r in flat) / n)
-        m["rollout/valid_rate"].append(sum(r.valid for r in flat) / n)
-        m["rollout/stop_rate"].append(sum(r.stopped for r in flat) / n)
-        m["rollout/action_tokens"].append(loss_mask.sum().item() / n)
-        m["rollout/images_per_rollout"].append(sum(batch["num_images"]) / n)
-        m["time/rollout_s"].append(t_rollout)
-        m["time/old_logps_s"].append(t_old)
+        local = {"rank": self.accelerator.process_index, "seeds": list(seeds), "rewards": [r.reward for r in flat],
+                 "all_rewards": list(sampled.all_rewards), "turns": [r.turns for r in flat],
+                 "valid": [bool(r.valid) for r in flat], "stopped": [bool(r.stopped) for r in flat],
+                 "action_tokens": loss_mask.sum(dim=1).tolist(), "images": list(batch["num_images"]),
+                 "groups_sampled": sampled.sampled, "rejected": dict(sampled.rejected), "rounds": sampled.rounds,
+                 "unfilled_groups": sampled.unfilled, "rollout_s": t_rollout, "old_logps_s": t_old}
         if self._tis_local:
             old, sampler = batch["old_per_token_logps"], batch["sampling_per_token_logps"]
             w = tis_weights(old, sampler, loss_mask.to(old.dtype), self.run.tis_clip)
             sel = loss_mask.bool()
-            m["tis/weight_mean"].append(w[sel].mean().item() if sel.any() else 1.0)
-            m["tis/truncated_frac"].append((w[sel] >= self.run.tis_clip).float().mean().item() if sel.any() else 0.0)
-            m["tis/abs_logp_diff_mean"].append((old - sampler)[sel].abs().mean().item() if sel.any() else 0.0)
-        self.iteration_log.append({
+            local["tis"] = [int(sel.sum()), w[sel].sum().item(), int((w[sel] >= self.run.tis_clip).sum()),
+                            (old - sampler)[sel].abs().sum().item()]
+        ranks = gather_object([local])
+
+        def every(key):
+            return [v for part in ranks for v in part[key]]
+
+        def total(key):
+            return sum(part[key] for part in ranks)
+
+        rewards, all_rewards = torch.tensor(every("rewards"), dtype=torch.float32), every("all_rewards")
+        n = len(rewards)
+        rejected = {k: sum(part["rejected"][k] for part in ranks) for k in local["rejected"]}
+        row = {
             "global_step": self.state.global_step,
             "reward_mean": rewards.mean().item(),
-            "reward_all_sampled": m["rollout/reward_all_sampled"][-1],
-            "groups_sampled": sampled.sampled, "rejected": dict(sampled.rejected), "unfilled_groups": sampled.unfilled,
-            "rounds": sampled.rounds, "turns_mean": m["rollout/turns_mean"][-1],
-            "valid_rate": m["rollout/valid_rate"][-1], "rollout_s": t_rollout, "old_logps_s": t_old,
-        })
+            "reward_all_sampled": sum(all_rewards) / max(len(all_rewards), 1),
+            "groups_sampled": total("groups_sampled"), "rejected": rejected,
+            "unfilled_groups": total("unfilled_groups"), "rounds": max(part["rounds"] for part in ranks),
+            "turns_mean": sum(every("turns")) / n, "valid_rate": sum(every("valid")) / n,
+            "rollout_s": max(part["rollout_s"] for part in ranks),
+            "old_logps_s": max(part["old_logps_s"] for part in ranks),
+            "ranks": [{"rank": part["rank"], "seeds": part["seeds"], "rollouts": len(part["rewards"]),
+                       "groups_sampled": part["groups_sampled"], "rounds": part["rounds"],
+                       "turns_mean": sum(part["turns"]) / max(len(part["turns"]), 1), "rollout_s": part["rollout_s"]}
+                      for part in ranks],
+        }
+        m = self._metrics[mode]
+        m["reward"].append(row["reward_mean"])
+        m["reward_std"].append(rewards.std().item())
+        m["dynamic_sampling/groups_sampled"].append(float(row["groups_sampled"]))
+        m["dynamic_sampling/rejected_same_level"].append(float(rejected["same_level"]))
+        m["dynamic_sampling/rejected_incomplete"].append(float(rejected["incomplete"]))
+        m["dynamic_sampling/rounds"].append(float(row["rounds"]))
+        m["dynamic_sampling/unfilled_groups"].append(float(row["unfilled_groups"]))
+        m["rollout/reward_all_sampled"].append(row["reward_all_sampled"])
+        m["rollout/turns_mean"].append(row["turns_mean"])
+        m["rollout/valid_rate"].append(row["valid_rate"])
+        m["rollout/stop_rate"].append(sum(every("stopped")) / n)
+        m["rollout/action_tokens"].append(sum(every("action_tokens")) / n)
+        m["rollout/images_per_rollout"].append(sum(every("images")) / n)
+        m["time/rollout_s"].append(row["rollout_s"])
+        m["time/old_logps_s"].append(row["old_logps_s"])
+        if self._tis_local:
+            tokens, w_sum, truncated, diff = (sum(part["tis"][i] for part in ranks) for i in range(4))
+            m["tis/weight_mean"].append(w_sum / tokens if tokens else 1.0)
+            m["tis/truncated_frac"].append(truncated / tokens if tokens else 0.0)
+            m["tis/abs_logp_diff_mean"].append(diff / tokens if tokens else 0.0)
+        self.iteration_log.append(row)
 
     # ------------------------------------------------------------------------------------------- loss
     def _compute_loss(self, model, inputs):

@@ -19,22 +19,33 @@ all turns of all rollouts in lock-step batches:
 :func:`trainers.recipe.filter_groups` rejects (incomplete, or all K rewards on one level) are replaced by
 groups of fresh task seeds for up to ``max_rounds`` rounds; groups still missing are filled with rejected ones.
 
+With several processes each one collects its own groups (a group's K rollouts never span processes) and refills
+its own rejections from its share of the refill stream. The loops stay in lock-step: given ``any_rank``, every
+process runs as many sampling rounds and turns as the busiest one (``generate_turn`` gets an empty list once its
+own rollouts are done), so each calls the sampler equally often, as samplers that gather across processes
+need (vLLM server mode, DeepSpeed ZeRO-3).
+
 Task seeds come from three streams, all defined here:
 
 - **dataset** tasks: task ``i`` of run seed ``s`` is ``DATASET_SEED_STRIDE * (s + 1) + i`` (7919;
   :func:`dataset_task_seeds`);
-- **refills** for rejected groups: the ``j``-th (``j >= 1``) is ``SEED_STRIDE * (s + 1) + j``
-  (:func:`refill_seed`, ``gizmo_gym.sharding.SEED_STRIDE = 1_000_003``);
+- **refills** for rejected groups: the ``j``-th (``j >= 1``) of process ``r`` of ``W`` is
+  ``SEED_STRIDE * (s + 1) + (j - 1) * W + r + 1``, i.e. ``SEED_STRIDE * (s + 1) + j`` with one process
+  (:func:`refill_seed`, ``gizmo_gym.sharding.SEED_STRIDE = 1_000_003``); the processes interleave, so no two
+  draw the same refill;
 - **held-out** evaluation tasks: ``HELD_OUT_SEED_BASE + i`` (555 000 up; :func:`held_out_seeds`), the same
   for every run seed.
 
 Within one run they are disjoint while the dataset lies below the held-out seeds,
 ``7919 * (s + 1) + n_tasks <= 555_000`` (``s = 0``: up to 547 081 tasks; ``s <= 68``: up to 8 589), and there
-are at most 445 003 held-out tasks: the refill stream starts above both, at ``1_000_003 * (s + 1) + 1``.
+are at most 445 003 held-out tasks: the refill stream starts above both, at ``1_000_003 * (s + 1) + 1``, and stays
+below the next run seed's while a run draws fewer than 1 000 003 refills over all processes.
 
 Example:
     >>> dataset_task_seeds(0, 3), refill_seed(0, 1), held_out_seeds(2)
     ([7919, 7920, 7921], 1000004, [555000, 555001])
+    >>> [refill_seed(0, j, rank=r, world_size=2) for j in (1, 2) for r in (0, 1)]
+    [1000004, 1000005, 1000006, 1000007]
 """
 
 from __future__ import annotations
@@ -63,9 +74,13 @@ def dataset_task_seeds(seed: int, n: int) -> list[int]:
     return [base + i for i in range(n)]
 
 
-def refill_seed(seed: int, j: int) -> int:
-    """The ``j``-th (``j >= 1``) replacement task seed of run seed ``seed``: ``SEED_STRIDE * (seed + 1) + j``."""
-    return SEED_STRIDE * (seed + 1) + j
+def refill_seed(seed: int, j: int, rank: int = 0, world_size: int = 1) -> int:
+    """The ``j``-th (``j >= 1``) replacement task seed of process ``rank`` of ``world_size`` under run seed
+    ``seed``: ``SEED_STRIDE * (seed + 1) + (j - 1) * world_size + rank + 1`` (``SEED_STRIDE * (seed + 1) + j``
+    with one process)."""
+    if not 0 <= rank < world_size:
+        raise ValueError(f"rank {rank} is not a process of world_size {world_size}")
+    return SEED_STRIDE * (seed + 1) + (j - 1) * world_size + rank + 1
 
 
 def held_out_seeds(n: int) -> list[int]:
@@ -134,19 +149,24 @@ class RolloutCollector:
         system_prompt: the conversations' system prompt (``None``: the env's ``system_prompt`` option, i.e. the
             conversation of ``env.unwrapped.conversation``).
         seed: the run seed (selects the refill seed stream).
+        rank: this process's index, ``world_size``: the number of processes (their share of the refill stream).
+        any_rank: ``flag -> bool``, whether the flag is true on any process: a collective each process calls at
+            the same points, which keeps the rounds and turns of all processes in lock-step (``None``: one process).
     """
 
     def __init__(self, env_factory: Callable, processor, generate_turn: Callable[[list[Rollout]], list[Generation]],
                  *, group_size: int, max_new_tokens_per_turn: int, max_completion_length: int,
-                 system_prompt: str | None = None, seed: int = 0):
+                 system_prompt: str | None = None, seed: int = 0, rank: int = 0, world_size: int = 1,
+                 any_rank: Callable[[bool], bool] | None = None):
         self.env_factory, self.processor, self.generate_turn = env_factory, processor, generate_turn
         self.group_size = group_size
         self.max_new_tokens_per_turn = max_new_tokens_per_turn
         self.max_completion_length = max_completion_length
         self.system_prompt = system_prompt
-        self.seed = seed
+        self.seed, self.rank, self.world_size = seed, rank, world_size
+        self.any_rank = any_rank
         self.refills = 0
-        """Refill seeds drawn so far (the next is ``refill_seed(seed, refills + 1)``)."""
+        """Refill seeds this process drew so far (the next is ``refill_seed(seed, refills + 1, rank, world_size)``)."""
         self._envs: list = []
 
     def envs(self, n: int) -> list:
@@ -158,11 +178,16 @@ class RolloutCollector:
     def next_refill_seed(self) -> int:
         """Draw the next seed of the refill stream."""
         self.refills += 1
-        return refill_seed(self.seed, self.refills)
+        return refill_seed(self.seed, self.refills, self.rank, self.world_size)
+
+    def _any(self, flag: bool) -> bool:
+        """Whether ``flag`` holds on any process (on this one alone without ``any_rank``)."""
+        return flag if self.any_rank is None else self.any_rank(flag)
 
     # --------------------------------------------------------------------------------------------- episodes
     def rollout_groups(self, seeds: list[int]) -> list[Rollout]:
-        """K rollouts of each task seed (group ``g`` is ``[g * K, (g + 1) * K)``), all turns batched."""
+        """K rollouts of each task seed (group ``g`` is ``[g * K, (g + 1) * K)``), all turns batched; with
+        ``any_rank``, turns go on (with no rollouts here) while any process has an active rollout."""
         K = self.group_size
         rollouts, task = [], None
         for i, env in enumerate(self.envs(len(seeds) * K)):
@@ -172,7 +197,7 @@ class RolloutCollector:
             else:  # ... and are shared by its K rollouts (no regeneration)
                 obs, _ = env.reset(seed=int(seeds[i // K]), options={"task": task})
             rollouts.append(self._start(env, obs))
-        while active := [r for r in rollouts if not r.done]:
+        while self._any(bool(active := [r for r in rollouts if not r.done])):
             for r, gen in zip(active, self.generate_turn(active)):
                 self._step(r, gen)
         return rollouts
@@ -218,14 +243,16 @@ class RolloutCollector:
 
         Round 1 rolls out ``seeds``; each later round rolls out one refill seed per group still missing
         (the seeds for the next round are drawn at the end of every round). After ``max_rounds`` rounds the
-        missing groups are filled with rejected ones, in rejection order.
+        missing groups are filled with rejected ones, in rejection order. With ``any_rank`` a process whose batch
+        is full takes part in the other processes' later rounds with no groups (``rounds`` counts its own).
         """
         K, n_groups = self.group_size, len(seeds)
         kept, rejected = [], []
         counts = {"incomplete": 0, "same_level": 0}
-        sampled = rounds = 0
-        while len(kept) < n_groups and rounds < max_rounds:
-            rounds += 1
+        sampled = rounds = run = 0
+        while run < max_rounds and self._any(len(kept) < n_groups):
+            run += 1
+            rounds += bool(seeds)
             rollouts = self.rollout_groups(seeds)
             sampled += len(seeds)
             good, why = filter_groups([r.reward for r in rollouts], [r.completed for r in rollouts], K)

@@ -8,12 +8,17 @@ Eq. 8 with ``m_{t,j}`` = action tokens and ``w_t`` = the flag. LoRA through PEFT
 checkpoints every ``save_steps`` and resume from the last one in ``output_dir``; the log carries the loss and
 ``supervised_token_share`` (loss-bearing tokens / all non-padding tokens of the batch).
 
+Batch: an optimizer step takes ``per_device_train_batch_size x gradient_accumulation_steps x processes``
+conversations, so with those fields it grows with the number of processes; ``global_batch_size`` fixes it
+instead (:meth:`SFTRunConfig.accumulation_steps` derives the accumulation from the job's :func:`world_size`).
+
 Phases, in order: config → model + processor → dataset → trainer → train → save (``output_dir/final``).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -21,6 +26,7 @@ from pathlib import Path
 
 from trl import SFTConfig, SFTTrainer
 
+from gizmo_gym.config import check_int
 # LoraSettings, apply_overrides, latest_checkpoint and set_torch_threads live in trainers.common (shared with
 # trainers.grpo); importing them from here keeps working.
 from trainers.common import (FullWeightsResume, LoraSettings, apply_overrides, count_parameters, has_accelerator,
@@ -29,7 +35,17 @@ from trainers.config import ConfigError, load_config
 from trainers.warmup import ScriptedWarmup, scripted_warmup_dataset
 
 __all__ = ["GizmoSFTTrainer", "LoraSettings", "SFTRunConfig", "apply_overrides", "build_trainer", "latest_checkpoint",
-           "load_dataset_dir", "main", "set_torch_threads", "train"]
+           "load_dataset_dir", "main", "set_torch_threads", "train", "world_size"]
+
+
+def world_size() -> int:
+    """Processes of this job: the initialised ``torch.distributed`` group's size, else the launcher's
+    ``WORLD_SIZE`` (``accelerate launch``, ``torchrun`` and ``deepspeed`` set it), else 1."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_world_size()
+    return int(os.environ.get("WORLD_SIZE", "1"))
 
 
 @dataclass
@@ -57,7 +73,12 @@ class SFTRunConfig:
     per_device_train_batch_size: int = 1
     """Conversations per device per micro-batch."""
     gradient_accumulation_steps: int = 1
-    """Micro-batches per optimizer step."""
+    """Micro-batches per optimizer step on each process: a step takes ``per_device_train_batch_size x
+    gradient_accumulation_steps x processes`` conversations (leave it at 1 when ``global_batch_size`` is set)."""
+    global_batch_size: int | None = None
+    """Conversations per optimizer step over all processes, whatever their number: the accumulation becomes
+    ``global_batch_size / (per_device_train_batch_size x processes)``, which must be a whole number
+    (``None``: ``gradient_accumulation_steps`` as given)."""
     max_length: int | None = None
     """Truncate conversations to this many tokens (``None``: no truncation; keep it above the longest episode,
     since truncation cuts late turns and their images)."""
@@ -100,6 +121,25 @@ class SFTRunConfig:
     scripted_warmup: ScriptedWarmup | None = None
     """CPU demo only: when ``dataset`` does not exist, record this scripted warm-up set from the env into it
     (:mod:`trainers.warmup`); real runs point ``dataset`` at ``expert.generate`` output instead."""
+
+    def __post_init__(self):
+        check_int("per_device_train_batch_size", self.per_device_train_batch_size, 1)
+        check_int("gradient_accumulation_steps", self.gradient_accumulation_steps, 1)
+        if self.global_batch_size is not None:
+            check_int("global_batch_size", self.global_batch_size, 1)
+            if self.gradient_accumulation_steps != 1:
+                raise ConfigError(f"global_batch_size {self.global_batch_size} and gradient_accumulation_steps "
+                                  f"{self.gradient_accumulation_steps}: set one of them")
+
+    def accumulation_steps(self, world_size: int) -> int:
+        """Micro-batches per optimizer step on each of ``world_size`` processes."""
+        if self.global_batch_size is None:
+            return self.gradient_accumulation_steps
+        per_step = self.per_device_train_batch_size * world_size
+        if self.global_batch_size % per_step:
+            raise ConfigError(f"global_batch_size {self.global_batch_size} is not a multiple of per_device_train_"
+                              f"batch_size {self.per_device_train_batch_size} x {world_size} processes")
+        return self.global_batch_size // per_step
 
 
 class GizmoSFTTrainer(FullWeightsResume, SFTTrainer):
@@ -162,7 +202,7 @@ def build_trainer(cfg: SFTRunConfig, train_dataset=None, model=None, processor=N
         max_steps=cfg.max_steps,
         num_train_epochs=cfg.num_train_epochs,
         per_device_train_batch_size=cfg.per_device_train_batch_size,
-        gradient_accumulation_steps=cfg.gradient_accumulation_steps,
+        gradient_accumulation_steps=cfg.accumulation_steps(world_size()),
         weight_decay=cfg.weight_decay,
         adam_beta2=cfg.adam_beta2,
         max_grad_norm=cfg.max_grad_norm,
