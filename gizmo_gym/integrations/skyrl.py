@@ -12,9 +12,10 @@ SkyRL's generator then builds one env per trajectory as
     out = env.step("<stop>{}</stop>")    # {"observations": [...], "reward": 1.125, "done": True, "metadata": {...}}
 
 * ``env_config``: the env's options, the fields of :class:`gizmo_gym.EnvConfig` (a dict or omegaconf
-  ``DictConfig``; SkyRL passes ``environment.skyrl_gym.gizmo_placement``). Unknown keys raise ``ConfigError``.
-  ``image_history`` must stay ``None``: SkyRL appends each observation to the chat history, and an env cannot
-  take images out of earlier turns.
+  ``DictConfig``; SkyRL's generator passes ``environment.skyrl_gym.gizmo_placement``, or ``{}`` where its config
+  has no such block), laid over the defaults given to :func:`register` (none for the import's registration).
+  Unknown keys raise ``ConfigError``. ``image_history`` must stay ``None``: SkyRL appends each observation to
+  the chat history, and an env cannot take images out of earlier turns.
 * ``extras`` (SkyRL: the dataset row's columns other than ``prompt`` and ``env_class``): ``task``, the env's
   ``reset(options={"task": ...})`` (a generator seed, a task index or a task id), and ``seed``, its
   ``reset(seed=...)``; both may be missing or None (drawn). SkyRL's generator also writes ``max_turns``
@@ -29,12 +30,19 @@ the dataset row's prompt: the env writes the system prompt and the first observa
 the action text to the env verbatim and returns the env's reward (0 until the last step, then Eq. 7) and
 ``done = terminated or truncated``; the next observation comes as one user message, none once done (as in
 SkyRL's own envs). ``metadata`` holds the env's ``info`` and the ``terminated`` / ``truncated`` flags.
+
+One thread per process: ``gizmo_gym.render`` draws on one OpenGL context per process, usable only from the thread
+that created it, so every ``GizmoSkyRLEnv`` of a process must be built and called from one thread; a call from
+another thread raises ``RuntimeError``. With SkyRL set ``environment.skyrl_gym.max_env_workers=0`` (its generator
+then calls ``init`` / ``step`` on its event-loop thread instead of a thread pool).
 """
 
 from __future__ import annotations
 
 import base64
+import functools
 import io
+import threading
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -43,6 +51,7 @@ try:
     import skyrl_gym
     from omegaconf import DictConfig, OmegaConf
     from skyrl_gym.envs.base_text_env import BaseTextEnv, BaseTextEnvStepOutput
+    from skyrl_gym.envs.registration import deregister
 except ImportError as e:  # pragma: no cover - the message is the point
     raise ImportError(f"gizmo_gym.integrations.skyrl needs skyrl-gym ({e}): pip install 'gizmo-gym[skyrl]'") from e
 
@@ -54,6 +63,21 @@ __all__ = ["SKYRL_ENV_ID", "GizmoSkyRLEnv", "env_config_from", "image_part", "op
 
 SKYRL_ENV_ID = "gizmo_placement"
 """The id this module registers with ``skyrl_gym`` (SkyRL: ``environment.env_class=gizmo_placement``)."""
+
+_thread: int | None = None
+"""``threading.get_ident()`` of the thread the process's envs run on (set by the first env call)."""
+
+
+def _check_thread() -> None:
+    global _thread
+    me = threading.get_ident()
+    if _thread is None:
+        _thread = me
+    elif me != _thread:
+        raise RuntimeError(
+            f"GizmoSkyRLEnv called from thread {threading.current_thread().name!r}, but this process's envs run on "
+            f"thread id {_thread}: GizmoPlacement-v0 renders on one OpenGL context per process, usable only from the "
+            "thread that created it. Call every env from one thread; with SkyRL set environment.skyrl_gym.max_env_workers=0")
 
 
 def image_part(image: np.ndarray) -> dict:
@@ -80,19 +104,23 @@ def openai_message(message: Mapping, images: Sequence[np.ndarray]) -> dict:
     return {"role": message["role"], "content": content}
 
 
-def env_config_from(env_config: EnvConfig | Mapping | None) -> EnvConfig:
-    """The checked :class:`EnvConfig` of SkyRL's ``env_config`` (None: the defaults).
+def _plain(env_config: Mapping | None) -> dict:
+    if env_config is None:
+        return {}
+    return OmegaConf.to_container(env_config, resolve=True) if isinstance(env_config, DictConfig) else dict(env_config)
+
+
+def env_config_from(env_config: EnvConfig | Mapping | None, defaults: Mapping | None = None) -> EnvConfig:
+    """The checked :class:`EnvConfig` of SkyRL's ``env_config`` laid over ``defaults`` (both None: the
+    EnvConfig defaults; an ``EnvConfig`` is taken whole).
 
     Raises:
         ConfigError: an unknown option, a value out of range, or ``image_history`` set.
     """
-    if env_config is None:
-        cfg = EnvConfig()
-    elif isinstance(env_config, EnvConfig):
+    if isinstance(env_config, EnvConfig):
         cfg = env_config
     else:
-        data = OmegaConf.to_container(env_config, resolve=True) if isinstance(env_config, DictConfig) else dict(env_config)
-        cfg = from_dict(EnvConfig, data, prefix="env.")
+        cfg = from_dict(EnvConfig, {**_plain(defaults), **_plain(env_config)}, prefix="env.")
     cfg.validate()
     if cfg.image_history is not None:
         raise ConfigError(f"env.image_history: expected null with skyrl_gym, got {cfg.image_history!r} (SkyRL appends "
@@ -109,9 +137,11 @@ class GizmoSkyRLEnv(BaseTextEnv):
         observations, actions: the episode so far (the env's observation dicts and the action texts).
     """
 
-    def __init__(self, env_config: EnvConfig | Mapping | None = None, extras: Mapping[str, Any] | None = None):
+    def __init__(self, env_config: EnvConfig | Mapping | None = None, extras: Mapping[str, Any] | None = None, *,
+                 defaults: Mapping | None = None):
+        _check_thread()
         super().__init__()
-        self.config = env_config_from(env_config)
+        self.config = env_config_from(env_config, defaults)
         extras = dict(extras or {})
         self.task = extras.get("task")
         self.seed = None if extras.get("seed") is None else check_int("extras.seed", extras["seed"], 0)
@@ -128,6 +158,7 @@ class GizmoSkyRLEnv(BaseTextEnv):
     def init(self, prompt: Any = None) -> tuple[list[dict], dict]:
         """Reset the env (``extras`` ``task`` / ``seed``) and return ``([system, user], {"info": reset info})``.
         ``prompt`` (the dataset row's) is not used."""
+        _check_thread()
         options = None if self.task is None else {"task": self.task}
         obs, info = self.env.reset(seed=self.seed, options=options)
         self.observations, self.actions, self._infos, self._last, self.turns = [obs], [], [], None, 0
@@ -138,6 +169,7 @@ class GizmoSkyRLEnv(BaseTextEnv):
     def step(self, action: str) -> BaseTextEnvStepOutput:
         """Send ``action`` to the env verbatim; return the next observation (none once done), the env's reward,
         ``done = terminated or truncated`` and ``metadata = {"info", "terminated", "truncated"}``."""
+        _check_thread()
         obs, reward, terminated, truncated, info = self.env.step(action)
         self.turns += 1
         self.actions.append(action)
@@ -170,14 +202,33 @@ class GizmoSkyRLEnv(BaseTextEnv):
 
     def close(self) -> None:
         """Close the wrapped env (its renderer's GL resources)."""
+        _check_thread()
         self.env.close()
 
 
-def register(env_id: str = SKYRL_ENV_ID) -> None:
-    """Register :class:`GizmoSkyRLEnv` with ``skyrl_gym`` under ``env_id`` (done for :data:`SKYRL_ENV_ID` on
-    import; a second call with the same id does nothing)."""
-    if env_id not in skyrl_gym.registry:
+def register(env_id: str = SKYRL_ENV_ID, env_config: Mapping | None = None) -> None:
+    """Register :class:`GizmoSkyRLEnv` with ``skyrl_gym`` under ``env_id`` (done for :data:`SKYRL_ENV_ID`, without
+    defaults, on import).
+
+    Args:
+        env_id: the registry id (SkyRL's ``env_class``).
+        env_config: default env options of every env made under ``env_id``; the ``env_config`` given to ``make``
+            overrides them key by key. For a SkyRL config without an ``environment.skyrl_gym.<env_id>`` block,
+            call this in the training entrypoint. None: no defaults, and an id already registered is kept as is.
+
+    Raises:
+        ConfigError: ``env_config`` is not a valid set of env options.
+    """
+    if env_config is None and env_id in skyrl_gym.registry:
+        return
+    if env_id in skyrl_gym.registry:
+        deregister(env_id)
+    if env_config is None:
         skyrl_gym.register(id=env_id, entry_point=f"{__name__}:GizmoSkyRLEnv")
+    else:
+        defaults = _plain(env_config)
+        env_config_from(defaults)  # checked now, not at the first episode
+        skyrl_gym.register(id=env_id, entry_point=functools.partial(GizmoSkyRLEnv, defaults=defaults))
 
 
 register()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 import io
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -13,12 +14,13 @@ import skyrl_gym
 from omegaconf import OmegaConf
 from PIL import Image
 from skyrl_gym.envs.base_text_env import BaseTextEnv, BaseTextEnvStepOutput
+from skyrl_gym.envs.registration import deregister
 
 from expert.policy import ExpertPolicy
 from gizmo_gym import EnvConfig, make_env
 from gizmo_gym.conversation import observation_images
 from gizmo_gym.errors import ConfigError
-from gizmo_gym.integrations.skyrl import SKYRL_ENV_ID, GizmoSkyRLEnv
+from gizmo_gym.integrations.skyrl import SKYRL_ENV_ID, GizmoSkyRLEnv, register
 
 SYSTEM = "Place the asset; reply with one action tag."
 BASE = dict(image_size=64, max_turns=6, system_prompt=SYSTEM)
@@ -149,3 +151,29 @@ def test_registered_with_skyrl_gym_and_built_from_a_plain_dict():
 def test_bad_options_are_refused_at_make(env_config, extras, match):
     with pytest.raises(ConfigError, match=match):
         skyrl_gym.make(SKYRL_ENV_ID, env_config=OmegaConf.create(env_config), extras=extras)
+
+
+def test_register_sets_defaults_under_the_env_config_of_make():
+    register("gizmo_placement_small", env_config={"image_size": 48, "max_turns": 3})
+    try:
+        # a SkyRL config without an environment.skyrl_gym.<env_class> block: its generator passes {}
+        assert skyrl_gym.make("gizmo_placement_small", env_config={}).config == EnvConfig(image_size=48, max_turns=3)
+        made = skyrl_gym.make("gizmo_placement_small", env_config=OmegaConf.create({"max_turns": 5}), extras={"max_turns": 5})
+        assert made.config == EnvConfig(image_size=48, max_turns=5) and made.max_turns == 5
+        register("gizmo_placement_small")  # without defaults: an id already registered is kept
+        assert skyrl_gym.make("gizmo_placement_small", env_config={}).config.image_size == 48
+        with pytest.raises(ConfigError, match=r"env\.image_size: expected an integer from 32 to 2048, got 8"):
+            register("gizmo_placement_bad", env_config={"image_size": 8})
+        assert "gizmo_placement_bad" not in skyrl_gym.registry
+    finally:
+        deregister("gizmo_placement_small")
+
+
+def test_a_call_from_a_second_thread_is_refused_with_the_skyrl_setting_to_use():
+    env = skyrl_gym.make(SKYRL_ENV_ID, env_config={"image_size": 48}, extras={"task": 4})
+    with ThreadPoolExecutor(1) as pool:  # what SkyRL's generator does with environment.skyrl_gym.max_env_workers > 0
+        with pytest.raises(RuntimeError, match=r"set environment\.skyrl_gym\.max_env_workers=0"):
+            pool.submit(env.init, []).result()
+    chat, _ = env.init([])  # the thread the envs run on still works
+    assert [decode(p).shape for p in chat[1]["content"][1:]] == [(48, 48, 3)] * 5
+    env.close()
