@@ -9,7 +9,7 @@ SkyRL's generator then builds one env per trajectory as
 
     env = skyrl_gym.make("gizmo_placement", env_config={"image_size": 224}, extras={"task": 3, "seed": 3})
     chat, meta = env.init([])            # [system message, first user message], {"info": reset info}
-    out = env.step("<stop>{}</stop>")    # {"observations": [...], "reward": 1.125, "done": True, "metadata": {...}}
+    out = env.step("<stop>{}</stop>")    # {"observations": [], "reward": <Eq. 7>, "done": True, "metadata": {...}}
 
 * ``env_config``: the env's options, the fields of :class:`gizmo_gym.EnvConfig` (a dict or omegaconf
   ``DictConfig``; SkyRL's generator passes ``environment.skyrl_gym.gizmo_placement``, or ``{}`` where its config
@@ -221,14 +221,14 @@ def register(env_id: str = SKYRL_ENV_ID, env_config: Mapping | None = None) -> N
     """
     if env_config is None and env_id in skyrl_gym.registry:
         return
+    entry: Any = f"{__name__}:GizmoSkyRLEnv"
+    if env_config is not None:
+        defaults = _plain(env_config)
+        env_config_from(defaults)  # checked now (before a registration is replaced), not at the first episode
+        entry = functools.partial(GizmoSkyRLEnv, defaults=defaults)
     if env_id in skyrl_gym.registry:
         deregister(env_id)
-    if env_config is None:
-        skyrl_gym.register(id=env_id, entry_point=f"{__name__}:GizmoSkyRLEnv")
-    else:
-        defaults = _plain(env_config)
-        env_config_from(defaults)  # checked now, not at the first episode
-        skyrl_gym.register(id=env_id, entry_point=functools.partial(GizmoSkyRLEnv, defaults=defaults))
+    skyrl_gym.register(id=env_id, entry_point=entry)
 
 
 register()

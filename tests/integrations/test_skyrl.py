@@ -165,6 +165,9 @@ def test_register_sets_defaults_under_the_env_config_of_make():
         with pytest.raises(ConfigError, match=r"env\.image_size: expected an integer from 32 to 2048, got 8"):
             register("gizmo_placement_bad", env_config={"image_size": 8})
         assert "gizmo_placement_bad" not in skyrl_gym.registry
+        with pytest.raises(ConfigError, match=r"unknown config key\(s\) env\.image_szie"):
+            register("gizmo_placement_small", env_config={"image_szie": 64})  # the registration in place stays
+        assert skyrl_gym.make("gizmo_placement_small", env_config={}).config.image_size == 48
     finally:
         deregister("gizmo_placement_small")
 
