@@ -115,6 +115,7 @@ class GizmoPlacementEnv(gym.Env):
         captions: bool = True,
         cloud: str = "scene",
         cloud_color: Sequence[int] | None = None,
+        point_radius: float | None = None,
         system_prompt: str | None = None,
         image_history: int | None = None,
         image_size: int = 448,
@@ -131,7 +132,8 @@ class GizmoPlacementEnv(gym.Env):
             aux_views=_plain(aux_views), ortho=_plain(ortho), ortho_axes=ortho_axes,
             overlay_asset=_plain(overlay_asset), overlay_gizmo=_plain(overlay_gizmo), captions=_plain(captions),
             cloud=cloud, cloud_color=None if cloud_color is None else tuple(_plain(c) for c in cloud_color),
-            system_prompt=system_prompt, image_history=_plain(image_history), image_size=_plain(image_size), invalid_action=invalid_action,
+            point_radius=_plain(point_radius), system_prompt=system_prompt, image_history=_plain(image_history),
+            image_size=_plain(image_size), invalid_action=invalid_action,
             exclude_symmetric=_plain(exclude_symmetric), asset_points=_plain(asset_points),
         ).validate()
         if render_mode not in (None, "rgb_array"):
@@ -146,6 +148,7 @@ class GizmoPlacementEnv(gym.Env):
         self.captions = bool(captions)
         self.cloud = cloud
         self.cloud_color = config.cloud_color
+        self.point_radius = config.point_radius
         #: The conversation options (see :meth:`conversation`).
         self.system_prompt = system_prompt
         self.image_history = config.image_history
@@ -341,7 +344,7 @@ class GizmoPlacementEnv(gym.Env):
             self._renderer = ObservationRenderer(
                 points, colors, task.asset_vertices, task.asset_faces, task.asset_colors,
                 frames, image_size=self.image_size, draw_asset=self.overlay_asset, draw_gizmo=self.overlay_gizmo,
-                draw_captions=self.captions,
+                draw_captions=self.captions, point_radius=self.point_radius,
             )
         return self._renderer
 

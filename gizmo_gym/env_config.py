@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from gizmo_gym.config import check_int, is_int
+from gizmo_gym.config import check_int, check_real, is_int
 from gizmo_gym.errors import ConfigError
 
 __all__ = ["CLOUDS", "ENV_ID", "EnvConfig", "INVALID_POLICIES", "make_env"]
@@ -93,6 +93,9 @@ class EnvConfig:
     """Paint every overlay cloud point this RGB colour (three integers 0-255) instead of its captured colour;
     ``None`` keeps the captured colours. With one colour the cloud's shape is its only cue (the skill
     diagnostic draws the target's points white). YAML: a list; stored as a tuple."""
+    point_radius: float | None = None
+    """Splat radius of the overlay cloud's points in metres (``None``: 0.6 x the cloud's median point spacing, so
+    neighbouring splats just touch). A larger radius draws a sparse or thin cloud as a solid shape."""
     system_prompt: str | None = None
     """System prompt of every chat conversation built from this env's observations (``None``:
     ``gizmo_gym.conversation.SYSTEM_PROMPT``). Expert data, SFT, GRPO rollouts and evaluation all take it from
@@ -146,6 +149,8 @@ class EnvConfig:
         c = self.cloud_color
         if c is not None and not (isinstance(c, tuple) and len(c) == 3 and all(is_int(x) and 0 <= x <= 255 for x in c)):
             raise ConfigError(f"env.cloud_color: expected null or three integers from 0 to 255 (RGB), got {c!r}")
+        if self.point_radius is not None:
+            check_real("env.point_radius", self.point_radius, 0.0, 1.0, lo_open=True)
         if self.system_prompt is not None and not (isinstance(self.system_prompt, str) and self.system_prompt.strip()):
             raise ConfigError(f"env.system_prompt: expected a non-empty string or null, got {self.system_prompt!r}")
         if self.image_history is not None:

@@ -41,7 +41,7 @@ from pathlib import Path
 
 from gizmo_gym.env_config import make_env
 from trainers import heldout, sft
-from trainers.common import count_parameters, latest_checkpoint, print_config, run_cli, save_final, \
+from trainers.common import apply_overrides, count_parameters, latest_checkpoint, print_config, run_cli, save_final, \
     set_torch_threads
 from trainers.config import ConfigError, load_config
 from trainers.grpo_trainer import GizmoGRPOTrainer, GRPORunConfig, RolloutEnvConfig, env_final_reward, grpo_args
@@ -81,7 +81,7 @@ def build_trainer(cfg: GRPORunConfig, model=None, processor=None, env_factory=No
 
 
 def _sft_warm_start(cfg: GRPORunConfig) -> None:
-    sft_cfg = load_config(cfg.init_sft_config, sft.SFTRunConfig)
+    sft_cfg = apply_overrides(load_config(cfg.init_sft_config, sft.SFTRunConfig), cfg.init_sft_overrides)
     if Path(sft_cfg.output_dir, "final") != Path(cfg.model):
         raise ConfigError(f"init_sft_config writes {sft_cfg.output_dir}/final, but model is {cfg.model}")
     print(f"== {cfg.model} missing: SFT warm start with {cfg.init_sft_config}")

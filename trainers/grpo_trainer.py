@@ -153,6 +153,9 @@ class GRPORunConfig:
     init_sft_config: str | None = None
     """When ``model`` is a local path that does not exist yet, first run ``trainers.sft`` with this YAML (whose
     ``output_dir``/final must be ``model``); lets the CPU demo run from a fresh clone."""
+    init_sft_overrides: list[str] = field(default_factory=list)
+    """``KEY=VALUE`` overrides of ``init_sft_config`` (like ``--set``), e.g. ``[seed=1, output_dir=runs/s1/sft]``
+    for another training seed of the whole chain."""
     init_select: InitSelection | None = None
     """Start GRPO from the SFT checkpoint (``checkpoint-*`` or ``final`` beside ``model``) whose greedy reward on
     validation tasks of ``eval_config``'s family is nearest ``target_reward`` (:class:`trainers.heldout.InitSelection`);
@@ -375,9 +378,16 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
 
     def sample_rewards(self, seeds: list[int]) -> list[float]:
         """Roll out K episodes of each task seed with the current policy (no training) and return their final
-        rewards as one flat list, the K rewards of each seed consecutive: a fixed-task measurement of the policy for monitoring and tests."""
+        rewards as one flat list, the K rewards of each seed consecutive: a fixed-task measurement of the policy
+        for monitoring and tests. With W processes (all must call it), process r rolls out seeds ``r, r + W, ...``
+        and every process returns the whole list."""
         self._gen_image_cache = {}
-        return [r.reward for r in self.collector.rollout_groups(list(seeds))]
+        W, K = self.accelerator.num_processes, self.num_generations
+        mine = [r.reward for r in self.collector.rollout_groups(list(seeds)[self.accelerator.process_index::W])]
+        if W == 1:
+            return mine
+        parts = gather_object([mine])
+        return [x for i in range(len(seeds)) for x in parts[i % W][i // W * K:(i // W + 1) * K]]
 
     # ------------------------------------------------------------------------------------------- batch
     def _generate_and_score_completions(self, inputs):

@@ -1,8 +1,8 @@
 # Expert SFT data of the skill diagnostic (configs/tasks/skill.yaml; docs/training.md "A skill from pixels").
 # Each conversation: `rotate z = -45` or `+45` (whichever undoes the start's turn), then `stop`.
 # The observation shows what decides the sign at 56 px: the orthographic view along local z with only the
-# target's own points in white (cloud: target, cloud_color), no asset surface, no gizmo, no captions; the box
-# outline stays.
+# target's own points as thick white splats (cloud: target, cloud_color, point_radius), no asset surface, no
+# gizmo, no captions; the box outline stays.
 num: 600
 seed: 1                   # conversation i uses task seed 1_000_003 + i; the test tasks are seeds 0, 1, ...
 env:                      # the env's options (gizmo_gym.env_config.EnvConfig; docs/env.md); the same layout in
@@ -19,6 +19,7 @@ env:                      # the env's options (gizmo_gym.env_config.EnvConfig; d
   captions: false
   cloud: target
   cloud_color: [255, 255, 255]
+  point_radius: 0.01      # 1 cm splats: the thin objects are drawn as solid bars at 56 px
 initializers: [yaw]
 inject: false             # two turns: nothing to recover from
 history: full

@@ -19,6 +19,7 @@ env:                      # the observation layout of configs/data/skill.yaml (c
   captions: false
   cloud: target
   cloud_color: [255, 255, 255]
+  point_radius: 0.01      # 1 cm splats: the thin objects are drawn as solid bars at 56 px
 report_image_size: 224
 report_samples: 4
 workers: 1

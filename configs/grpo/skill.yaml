@@ -29,6 +29,7 @@ env:                      # the observation layout of configs/data/skill.yaml
   captions: false
   cloud: target
   cloud_color: [255, 255, 255]
+  point_radius: 0.01      # 1 cm splats: the thin objects are drawn as solid bars at 56 px
 iterations: 16
 eval_tasks: 0
 prompts_per_iteration: 4

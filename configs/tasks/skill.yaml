@@ -2,7 +2,7 @@
 # result. The only error of x0 is a turn of exactly +45 or -45 degrees (sign uniform) about the asset's local z
 # (initializer "yaw"); centre and size are exact. The one right edit is `rotate z = -45` or `+45`, so a policy
 # that ignores its images gets the sign right half the time, and stopping at once keeps the start's low level.
-# Objects: YCB objects whose canonical footprint (x-y extents) is at least twice as long along y as along x, so
+# Objects: thin YCB objects whose canonical footprint (x-y extents) is over twice as long along y as along x, so
 # the view along local z (image up = +y) shows the object's points as a bar leaning inside a tall box: "/" when
 # the start is turned by +45 (answer: rotate z = -45), "\" when by -45 (answer: +45). Objects long along x would
 # flip that rule with the box's shape, an XOR that a tiny model learns far more slowly.
@@ -11,8 +11,7 @@ families: [room, clutter]
 objects_per_scene: [3, 5]
 targets_per_scene: 3
 near_duplicate_prob: 0.0
-object_names: [003_cracker_box, 004_sugar_box, 011_banana, 037_scissors, 040_large_marker, 042_adjustable_wrench,
-  048_hammer, 073-g_lego_duplo]
+object_names: [011_banana, 037_scissors, 040_large_marker, 042_adjustable_wrench, 048_hammer]
 num_frames: 6
 width: 160
 height: 120

@@ -121,3 +121,17 @@ def test_data_config_max_image_turns_is_the_envs_image_history():
     assert DataConfig(max_image_turns=3).validate().env.image_history == 3
     with pytest.raises(ConfigError, match="max_image_turns: 3 contradicts env.image_history: 2"):
         DataConfig(max_image_turns=3, env=EnvConfig(image_history=2)).validate()
+
+
+def test_point_radius_sets_the_splat_size(tasks):
+    """``point_radius`` reaches the renderer, and a 1 cm splat covers more of the ortho view than the default."""
+    kw = dict(tasks=tasks[:1], image_size=S, overlay_asset=False, overlay_gizmo=False, captions=False,
+              ortho_axes=["z"], cloud="target", cloud_color=(255, 255, 255))
+    small, big = GizmoPlacementEnv(**kw), GizmoPlacementEnv(point_radius=0.01, **kw)
+    a, _ = small.reset(seed=0)
+    b, _ = big.reset(seed=0)
+    assert big._renderer.point_radius == 0.01 and small._renderer.point_radius < 0.005
+    white = lambda im: int(np.all(im == 255, axis=-1).sum())  # noqa: E731
+    assert white(b["images"][2]) > 1.5 * white(a["images"][2]) > 0
+    with pytest.raises(ConfigError, match=r"^env\.point_radius: expected a finite number in \(0.0, 1.0\]"):
+        EnvConfig(point_radius=-1.0).validate()
