@@ -9,7 +9,7 @@
   of the asset to the target's partial point cloud, then ``update_pose`` turns to the registered pose.
 
 :func:`make_policy` turns a CLI name (``noop``, ``random``, ``expert``, ``icp``, ``icp-single``,
-``hf:PATH``) into a policy.
+``hf:PATH``, ``openai:MODEL``) into a policy.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ __all__ = [
     "register_asset", "relabelled_starts", "update_towards", "make_policy", "POLICY_NAMES",
 ]
 
-#: Names accepted by :func:`make_policy` (plus ``hf:PATH``).
+#: Names accepted by :func:`make_policy` (plus ``hf:PATH`` and ``openai:MODEL``).
 POLICY_NAMES = ("noop", "random", "expert", "icp", "icp-single")
 
 _STOP = "<stop>{}</stop>"
@@ -122,7 +122,9 @@ class ExpertBaseline(BaselinePolicy):
 
 def make_policy(name: str, seed: int = 0) -> Policy:
     """A policy from its CLI name: ``noop``, ``random``, ``expert``, ``icp`` (multi-hypothesis),
-    ``icp-single`` (from ``x0`` only) or ``hf:PATH`` (:meth:`trainers.policies.VLMPolicy.from_pretrained`).
+    ``icp-single`` (from ``x0`` only), ``hf:PATH`` (:meth:`trainers.policies.VLMPolicy.from_pretrained`) or
+    ``openai:MODEL`` (:class:`trainers.served.ServedPolicy`: ``OPENAI_BASE_URL`` / ``OPENAI_API_KEY``, the
+    default :class:`trainers.served.ServedConfig`; ``trainers.evaluate`` runs it concurrently instead).
 
     Raises:
         PolicyError: an unknown name.
@@ -141,4 +143,10 @@ def make_policy(name: str, seed: int = 0) -> Policy:
         from trainers.policies import VLMPolicy
 
         return VLMPolicy.from_pretrained(name[3:], seed=seed)
-    raise PolicyError(f"unknown policy {name!r}; expected one of {list(POLICY_NAMES)} or hf:PATH")
+    if name.startswith("openai:") and len(name) > 7:
+        import os
+
+        from trainers.served import ServedConfig, ServedPolicy
+
+        return ServedPolicy(name[7:], ServedConfig(base_url=os.environ.get("OPENAI_BASE_URL") or None), seed=seed)
+    raise PolicyError(f"unknown policy {name!r}; expected one of {list(POLICY_NAMES)}, hf:PATH or openai:MODEL")

@@ -2,12 +2,16 @@
 
     python -m trainers.evaluate --policy NAME [--num N] [--tasks DIR|CONFIG | --real ycbv|DIR]
                                 [--initializer I[,I...]] [--hard] [--workers K] [--shard I/N]
-                                [--image-size S] [--num-views V] [--config configs/eval/X.yaml] --out DIR
+                                [--image-size S] [--num-views V] [--config configs/eval/X.yaml]
+                                [--overwrite] --out DIR
+    python -m trainers.evaluate --policy openai:MODEL [--base-url URL] [--api-key KEY] [--concurrency K]
+                                [--max-retries R] [--request-timeout S] ... --out DIR   # a served VLM
     python -m trainers.evaluate --merge DIR [DIR ...] --out DIR        # shards -> one result
     python -m trainers.evaluate --combine DIR [DIR ...] --out FILE.md  # several policies -> one table
 
-Policies: ``noop``, ``random``, ``expert``, ``icp``, ``icp-single`` (:mod:`trainers.baselines`) and
-``hf:PATH`` (a transformers VLM checkpoint). Every task runs to the end (``stop``, an invalid action, or
+Policies: ``noop``, ``random``, ``expert``, ``icp``, ``icp-single`` (:mod:`trainers.baselines`),
+``hf:PATH`` (a transformers VLM checkpoint) and ``openai:MODEL`` (a model behind an OpenAI-compatible server,
+:mod:`trainers.served`: ``served.concurrency`` episodes at once in this process). Every task runs to the end (``stop``, an invalid action, or
 the turn limit) from every requested initializer (:mod:`trainers.episodes`: task source, initial poses,
 seeds, the episode loop); every metric comes from the env's ``evaluate`` (``info["metrics"]``).
 
@@ -15,7 +19,13 @@ Outputs in ``DIR``: ``results.json`` (one entry per initializer: the "before" an
 dataset, with the table's columns; :mod:`trainers.tables`), ``results.md``, ``results.csv``, ``episodes.json``
 (every episode: initial and final pose, per-turn metrics and actions) and ``report.html`` (:mod:`trainers.report`).
 
-This module holds the run's config (:class:`EvalConfig`), the worker pool, shard merging and the CLI.
+Resume: the CLI appends every finished episode to ``DIR/episodes.partial.jsonl`` (:class:`Journal`; flushed and
+fsynced per episode, per block with ``--workers K > 1``). A run started again with the same config (the fields
+of :func:`run_identity`) skips the episodes it holds, so the final outputs equal an uninterrupted run's; a
+journal of another config is refused, naming the fields that differ, unless ``--overwrite``. Transport
+failures of a served policy are run again on resume. The journal is removed once the outputs are written.
+
+This module holds the run's config (:class:`EvalConfig`), the journal, the worker pool, shard merging and the CLI.
 Workers: episodes are grouped in blocks of :data:`BLOCK` consecutive tasks (a generated scene is shared by
 consecutive seeds); blocks go to a process pool (:mod:`gizmo_gym.workers`: a worker whose setup raises,
 e.g. on an unknown policy, or that dies stops the run with that error instead of hanging); results are put
@@ -39,6 +49,7 @@ from gizmo_gym.config import check_int
 from gizmo_gym.errors import ConfigError, GizmoError
 from gizmo_gym.sharding import parse_shard, shard_arg
 from trainers.episodes import TaskSource, episode_seed, initial_pose, is_hard, run_episode
+from trainers.served import ServedConfig, is_served, served_summary
 from trainers.tables import (
     COLUMNS, HARD_COLUMNS, combined_markdown, csv_table, format_markdown, summarize, table_rows,
 )
@@ -46,10 +57,16 @@ from trainers.tables import (
 __all__ = [
     "EvalConfig", "TaskSource", "run_episode", "evaluate", "summarize", "table_rows", "format_markdown",
     "write_outputs", "merge_results", "combine_markdown", "COLUMNS", "HARD_COLUMNS", "BLOCK", "main",
+    "Journal", "JOURNAL_NAME", "run_identity", "ServedConfig",
 ]
 
 #: Consecutive tasks handed to one worker at a time (one shard unit).
 BLOCK = 8
+#: The journal of finished episodes in ``--out`` (see :class:`Journal`).
+JOURNAL_NAME = "episodes.partial.jsonl"
+#: Fields of :class:`EvalConfig` that do not change any episode's record (left out of :func:`run_identity`).
+_RUNTIME_FIELDS = ("workers", "report_samples", "report_image_size", "out", "served.base_url", "served.concurrency",
+                   "served.max_retries", "served.request_timeout", "served.backoff_s", "served.backoff_max_s")
 #: Env options that older runs (before ``env:`` was nested) kept at the top level of ``meta["config"]``.
 _FLAT_ENV_KEYS = ("max_turns", "num_views", "image_size", "invalid_action")
 
@@ -59,7 +76,7 @@ class EvalConfig:
     """Everything one evaluation run depends on (YAML: ``configs/eval/*.yaml``; CLI flags override it).
 
     Attributes:
-        policy: ``noop``, ``random``, ``expert``, ``icp``, ``icp-single`` or ``hf:PATH``.
+        policy: ``noop``, ``random``, ``expert``, ``icp``, ``icp-single``, ``hf:PATH`` or ``openai:MODEL``.
         tasks: a directory of task files, a task-generation YAML (``configs/tasks/*.yaml``), or None for the
             env's embedded default generator (``gizmo_gym.tasks.default_config()``).
         real: ``"ycbv"`` (the real YCB-Video frames in ``../shared/realdata/ycbv``) or a directory of real
@@ -84,6 +101,9 @@ class EvalConfig:
         shard: ``"I/N"``: evaluate only blocks ``b`` with ``b % N == I``; merge shards with ``--merge``.
         blank_images: every image the policy sees is a constant grey image (the same episodes otherwise): the
             control for "does the policy use its images" (meaningful for ``hf:`` policies).
+        served: how an ``openai:MODEL`` policy reaches its server (:class:`trainers.served.ServedConfig`:
+            ``base_url``, ``concurrency``, ``max_retries``, ``request_timeout``, ``max_tokens``, ...); the API
+            key is never part of the config (``--api-key`` or ``OPENAI_API_KEY``).
         report_samples: episodes shown turn by turn in the HTML report.
         report_image_size: image size of the report's re-rendered sample episodes.
         out: output directory.
@@ -103,6 +123,7 @@ class EvalConfig:
     workers: int = 1
     shard: str | None = None
     blank_images: bool = False
+    served: ServedConfig = field(default_factory=ServedConfig)
     report_samples: int = 6
     report_image_size: int = 448
     out: str = "out/eval"
@@ -130,6 +151,12 @@ class EvalConfig:
         check_int("first_task", self.first_task, 0, 2**31 - 2)
         if self.workers < 1:
             raise ConfigError(f"workers: expected an integer >= 1, got {self.workers!r}")
+        if not isinstance(self.served, ServedConfig):
+            raise ConfigError(f"served: expected a ServedConfig, got {type(self.served).__name__}")
+        self.served.validate()
+        if is_served(self.policy) and self.workers != 1:
+            raise ConfigError(f"workers: an openai: policy runs its episodes concurrently in one process (set "
+                              f"served.concurrency / --concurrency instead), got workers {self.workers}")
         if self.report_samples < 0:
             raise ConfigError(f"report_samples: expected an integer >= 0, got {self.report_samples!r}")
         lo, hi = IMAGE_SIZE_RANGE
@@ -158,7 +185,102 @@ class EvalConfig:
 
 
 # --------------------------------------------------------------------------------------------------
-# worker pool: one env and one policy per process, blocks of tasks in, episode records out
+# the journal: finished episodes on disk, so that a killed run resumes
+
+
+def run_identity(cfg: EvalConfig) -> dict:
+    """The config fields that decide the episodes, flattened (``"env.max_turns"``, ``"served.max_tokens"``):
+    every field but the runtime ones (worker count, report settings, ``out``, the served transport)."""
+    flat: dict = {}
+
+    def walk(prefix: str, d: dict) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(f"{prefix}{k}.", v)
+            else:
+                flat[prefix + k] = v
+
+    walk("", asdict(cfg))
+    return json.loads(json.dumps({k: v for k, v in flat.items() if k not in _RUNTIME_FIELDS}))
+
+
+class Journal:
+    """Finished episodes of one run: a header line ``{"journal": 1, "identity": ...}``, then one line
+    ``{"k": task index, "j": initializer position, "episode": record or null}`` per episode (null: skipped by
+    the hard-subset filter), each flushed and fsynced.
+
+    Opening an existing journal loads its episodes into :attr:`done` (a transport failure's record is not
+    loaded: the episode runs again) and cuts off a torn last line (a kill mid-write).
+
+    Args:
+        path: the file (created with its directory).
+        identity: :func:`run_identity` of the run.
+        overwrite: start over even when ``path`` holds another run's journal.
+
+    Raises:
+        ConfigError: ``path`` holds the journal of another config (naming the differing fields), or a
+            line before the last one is not valid JSON.
+    """
+
+    def __init__(self, path: str | Path, identity: dict, overwrite: bool = False):
+        self.path = Path(path)
+        self.identity = json.loads(json.dumps(identity))
+        self.done: dict[tuple[int, int], dict | None] = {}
+        if self.path.is_file() and not overwrite and self._load():
+            self._f = open(self.path, "a")
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(self.path, "w")
+            self._write({"journal": 1, "identity": self.identity})
+
+    def _load(self) -> bool:
+        """Read the journal; False when it holds no complete header (start it anew)."""
+        raw = self.path.read_bytes()
+        complete = raw[: raw.rfind(b"\n") + 1]
+        lines = complete.decode().splitlines()
+        if not lines:
+            return False
+        try:
+            header = json.loads(lines[0])
+            theirs = header["identity"]
+        except (ValueError, KeyError, TypeError):
+            raise ConfigError(f"{self.path}: not a trainers.evaluate journal (use --overwrite or another --out)") from None
+        if theirs != self.identity:
+            keys = sorted(set(theirs) | set(self.identity))
+            diff = [f"{k}: {theirs.get(k, '<unset>')!r} (journal) vs {self.identity.get(k, '<unset>')!r} (this run)"
+                    for k in keys if theirs.get(k, "<unset>") != self.identity.get(k, "<unset>")]
+            raise ConfigError(f"{self.path} holds the episodes of another config ({'; '.join(diff)}); "
+                              "run with --overwrite to start over, or use another --out")
+        for n, line in enumerate(lines[1:], start=2):
+            try:
+                d = json.loads(line)
+                key, rec = (int(d["k"]), int(d["j"])), d["episode"]
+            except (ValueError, KeyError, TypeError):
+                raise ConfigError(f"{self.path}: line {n} is not a journal entry (use --overwrite to start over)") from None
+            if rec is not None and "transport_error" in rec:
+                self.done.pop(key, None)  # no answer from the server: run it again
+            else:
+                self.done[key] = rec
+        if len(complete) != len(raw):  # a torn last line: the episode runs again
+            with open(self.path, "r+b") as f:
+                f.truncate(len(complete))
+        return True
+
+    def _write(self, obj) -> None:
+        self._f.write(json.dumps(obj) + "\n")
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def append(self, k: int, j: int, record: dict | None) -> None:
+        """Add one finished episode (flushed and fsynced before returning)."""
+        self._write({"k": int(k), "j": int(j), "episode": record})
+
+    def close(self) -> None:
+        self._f.close()
+
+
+# --------------------------------------------------------------------------------------------------
+# worker pool: one env and one policy per process, episodes in, episode records out
 
 _WORKER: dict = {}
 
@@ -171,27 +293,41 @@ def _worker_setup(cfg: EvalConfig, policy=None) -> None:
                    policy=policy if policy is not None else make_policy(cfg.policy, cfg.seed))
 
 
-def _run_block(ks: list[int]) -> list[dict]:
+def _prepare(cfg: EvalConfig, source: TaskSource, k: int, j: int, cache: dict | None = None):
+    """``(task, x0, initializer, seed, keep)`` of episode ``(k, j)``; ``cache`` keeps the last task loaded."""
+    if cache is not None and cache.get("k") == k:
+        task = cache["task"]
+    else:
+        task = source[k]
+        if cache is not None:
+            cache.update(k=k, task=task)
+    x0, init_name = initial_pose(task, k, cfg.initializers[j], cfg.seed)
+    keep = (lambda m: is_hard(task, m, cfg.hard_rot_deg, cfg.hard_add_rel)) if cfg.hard else None
+    return task, x0, init_name, episode_seed(cfg.seed, k, j), keep
+
+
+def _run_units(units: list[tuple[int, int]]) -> list[tuple[int, int, dict | None]]:
+    """Run episodes ``(task index, initializer position)`` in this worker: ``(k, j, record or None)``."""
     cfg, source, env, policy = (_WORKER[k] for k in ("cfg", "source", "env", "policy"))
     out = []
-    for k in ks:
-        task = source[k]
-        for j, name in enumerate(cfg.initializers):
-            x0, init_name = initial_pose(task, k, name, cfg.seed)
-            keep = (lambda m: is_hard(task, m, cfg.hard_rot_deg, cfg.hard_add_rel)) if cfg.hard else None
-            rec = run_episode(env, policy, task, x0, init_name, episode_seed(cfg.seed, k, j), keep=keep,
-                              blank_images=cfg.blank_images)
-            if rec is not None:
-                rec["index"] = k
-                out.append(rec)
+    for k, j in units:
+        task, x0, init_name, seed, keep = _prepare(cfg, source, k, j, _WORKER.setdefault("task_cache", {}))
+        out.append((k, j, run_episode(env, policy, task, x0, init_name, seed, keep=keep, blank_images=cfg.blank_images)))
     return out
 
 
-def evaluate(cfg: EvalConfig, progress: bool = True, policy=None) -> dict:
+def evaluate(cfg: EvalConfig, progress: bool = True, policy=None, *, journal: str | Path | None = None,
+             overwrite: bool = False, api_key: str | None = None) -> dict:
     """Run every episode of ``cfg`` (in ``cfg.workers`` processes) and return ``{"meta", "episodes"}``.
 
     ``policy``: an already built :class:`trainers.policies.Policy` to score instead of building ``cfg.policy``
     (which then only names it in the results), e.g. a model being trained; needs ``cfg.workers == 1``.
+    ``journal``: a :class:`Journal` file: finished episodes are appended to it, and the episodes it already
+    holds for this config are not run again (the CLI uses ``DIR/episodes.partial.jsonl``); ``overwrite``
+    starts it over when it holds another config's. ``api_key``: the key of an ``openai:`` policy (None:
+    ``OPENAI_API_KEY``). An ``openai:`` policy named by ``cfg.policy`` runs ``cfg.served.concurrency`` episodes
+    at once (:func:`trainers.served.run_served`); its transport failures stay in ``episodes`` (with
+    ``transport_error``), outside the tables, and are counted in ``meta["transport_failures"]``.
     """
     cfg.validate()
     if policy is not None and cfg.workers != 1:
@@ -200,36 +336,72 @@ def evaluate(cfg: EvalConfig, progress: bool = True, policy=None) -> dict:
     shard = parse_shard(cfg.shard)
     blocks = [list(range(b, min(b + BLOCK, len(source)))) for b in range(0, len(source), BLOCK)]
     blocks = [b for i, b in enumerate(blocks) if shard.owns(i)]
+    units = [(k, j) for b in blocks for k in b for j in range(len(cfg.initializers))]
+    jr = Journal(journal, run_identity(cfg), overwrite) if journal is not None else None
+    results: dict[tuple[int, int], dict | None] = {u: jr.done[u] for u in units if jr is not None and u in jr.done}
+    resumed = len(results)
     t0 = time.perf_counter()
-    results: list[list[dict]] = []
     from tqdm import tqdm
 
-    bar = tqdm(total=sum(map(len, blocks)), unit="task", disable=not progress, file=sys.stderr)
+    bar = tqdm(total=len(units), initial=resumed, unit="episode", disable=not progress, file=sys.stderr)
+
+    def finish(k: int, j: int, rec: dict | None) -> None:
+        if rec is not None:
+            rec["index"] = k
+        if jr is not None:
+            jr.append(k, j, rec)
+        results[(k, j)] = rec
+        bar.update(1)
+
     # the importable module's functions, not __main__'s: spawned workers must be able to unpickle them
     import trainers.evaluate as mod
 
-    if cfg.workers == 1:
-        mod._worker_setup(cfg, policy)
-        for b in blocks:
-            results.append(mod._run_block(b))
-            bar.update(len(b))
-        mod._WORKER["env"].close()
-        mod._WORKER.clear()
-    else:
-        # a worker whose setup fails (e.g. an unknown policy) or that dies stops the run with that error
-        from gizmo_gym.workers import run_in_processes
+    try:
+        if policy is None and is_served(cfg.policy):
+            from trainers.served import run_served
 
-        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the spawned workers
-        for res, b in zip(run_in_processes(mod._run_block, blocks, cfg.workers, setup=mod._worker_setup, setup_args=(cfg,)),
-                          blocks):  # in block order
-            results.append(res)
-            bar.update(len(b))
-    bar.close()
+            cache: dict = {}
+            run_served(cfg, [u for u in units if u not in results],
+                       lambda k, j: _prepare(cfg, source, k, j, cache), finish, api_key=api_key)
+        elif cfg.workers == 1:
+            mod._worker_setup(cfg, policy)
+            try:
+                for u in units:
+                    if u not in results:
+                        finish(*mod._run_units([u])[0])
+            finally:
+                mod._WORKER["env"].close()
+                mod._WORKER.clear()
+        else:
+            # a worker whose setup fails (e.g. an unknown policy) or that dies stops the run with that error
+            from gizmo_gym.workers import run_in_processes
+
+            jobs = [todo for b in blocks if (todo := [(k, j) for k in b for j in range(len(cfg.initializers))
+                                                      if (k, j) not in results])]
+            os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the spawned workers
+            for res in run_in_processes(mod._run_units, jobs, cfg.workers, setup=mod._worker_setup, setup_args=(cfg,)):
+                for k, j, rec in res:  # a block's episodes reach the journal when the block is done
+                    finish(k, j, rec)
+    finally:
+        bar.close()
+        if jr is not None:
+            jr.close()
     wall = time.perf_counter() - t0
-    episodes = [e for r in results for e in r]
+    episodes = [results[u] for u in units if results.get(u) is not None]
     meta = {"policy": cfg.policy + (" (images blanked)" if cfg.blank_images else ""), "tasks": source.name, "num_tasks": sum(map(len, blocks)), "config": asdict(cfg),
-            "num_episodes": len(episodes), "wall_s": wall, "workers": cfg.workers, "hard": cfg.hard}
+            "num_episodes": len(episodes), "wall_s": wall, "workers": cfg.workers, "hard": cfg.hard,
+            "resumed_episodes": resumed, **_episode_counts(episodes)}
     return {"meta": meta, "episodes": episodes}
+
+
+def _episode_counts(episodes: list[dict]) -> dict:
+    """``transport_failures`` (episodes left out of the tables) and, for a served policy, ``served``
+    (requests, retries, tokens, latency: :func:`trainers.served.served_summary`)."""
+    out: dict = {"transport_failures": int(sum("transport_error" in e for e in episodes))}
+    summary = served_summary(episodes)
+    if summary is not None:
+        out["served"] = summary
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
@@ -246,8 +418,8 @@ def write_outputs(result: dict, out: str | Path, report: bool = True) -> dict:
     (out / "episodes.json").write_text(json.dumps(episodes))
     columns = HARD_COLUMNS if meta.get("hard") else COLUMNS
     md = [f"Policy `{meta['policy']}` on {meta['tasks']} ({meta['num_tasks']} tasks, {meta['num_episodes']} episodes"
-          f"{', hard subset' if meta.get('hard') else ''}); {meta['wall_s']:.1f} s with {meta['workers']} worker(s).", "",
-          format_markdown(rows, meta["policy"], columns)]
+          f"{', hard subset' if meta.get('hard') else ''}); {meta['wall_s']:.1f} s with {meta['workers']} worker(s)."
+          + _served_line(meta), "", format_markdown(rows, meta["policy"], columns)]
     (out / "results.md").write_text("\n".join(md) + "\n")
     with open(out / "results.csv", "w", newline="") as f:
         csv.writer(f).writerows(csv_table(rows, meta["policy"]))
@@ -256,6 +428,22 @@ def write_outputs(result: dict, out: str | Path, report: bool = True) -> dict:
 
         write_report(out, meta, rows, episodes)
     return rows
+
+
+def _served_line(meta: dict) -> str:
+    """The results.md note on transport failures and a served policy's requests (empty for the others)."""
+    parts = []
+    if meta.get("transport_failures"):
+        parts.append(f" {meta['transport_failures']} episode(s) got no answer from the server (transport failures: "
+                     "not scored, left out of the table).")
+    s = meta.get("served")
+    if s:
+        tok = (f", {s['prompt_tokens']} prompt + {s['completion_tokens']} completion tokens"
+               if s.get("prompt_tokens") is not None and s.get("completion_tokens") is not None else "")
+        lat = f", mean latency {s['mean_latency_s']:.2f} s" if s.get("mean_latency_s") is not None else ""
+        parts.append(f" Served: {s['requests']} requests ({s['retries']} retries){tok}{lat}, concurrency "
+                     f"{meta['config'].get('served', {}).get('concurrency', 1)}.")
+    return "".join(parts)
 
 
 def _read_json(path: Path, what: str):
@@ -287,6 +475,8 @@ def merge_results(dirs: list[str | Path]) -> dict:
     episodes.sort(key=lambda e: (e["index"], order.get(e["initializer"], 0)))
     meta = dict(metas[0], num_tasks=sum(m["num_tasks"] for m in metas), num_episodes=len(episodes),
                 wall_s=sum(m["wall_s"] for m in metas), shards=[str(d) for d in dirs])
+    meta.pop("served", None)
+    meta.update(_episode_counts(episodes))
     return {"meta": meta, "episodes": episodes}
 
 
@@ -303,7 +493,7 @@ def combine_markdown(dirs: list[str | Path], columns=None) -> str:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m trainers.evaluate", description="Score a GizmoAct policy with the paper's pose metrics")
     p.add_argument("--config", default=None, help="YAML of an EvalConfig (configs/eval/*.yaml); flags override it")
-    p.add_argument("--policy", default=None, help="noop | random | expert | icp | icp-single | hf:PATH")
+    p.add_argument("--policy", default=None, help="noop | random | expert | icp | icp-single | hf:PATH | openai:MODEL")
     p.add_argument("--num", type=int, default=None, help="number of tasks (default: all of a directory, 20 generated)")
     p.add_argument("--first-task", type=int, default=None, help="index (generated: seed) of the first task (default 0)")
     p.add_argument("--tasks", default=None, help="task directory or task-generation YAML (default: the env's generator)")
@@ -319,6 +509,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--report-samples", type=int, default=None, help="episodes shown turn by turn in report.html")
     p.add_argument("--blank-images", action="store_true", default=None,
                    help="replace every image the policy sees by a constant grey image (the blind control)")
+    s = p.add_argument_group("served models (--policy openai:MODEL)")
+    s.add_argument("--base-url", default=None, help="OpenAI-compatible API root, e.g. http://localhost:8000/v1 "
+                   "(default: served.base_url, else OPENAI_BASE_URL)")
+    s.add_argument("--api-key", default=None, help="API key (default: OPENAI_API_KEY; never written to the outputs)")
+    s.add_argument("--concurrency", type=int, default=None, help="episodes in flight at once (1)")
+    s.add_argument("--max-retries", type=int, default=None, help="retries of a transient failure per request (5)")
+    s.add_argument("--request-timeout", type=float, default=None, help="seconds per request (120)")
+    s.add_argument("--max-tokens", type=int, default=None, help="completion tokens per turn (256)")
+    s.add_argument("--temperature", type=float, default=None, help="sampling temperature (0: greedy)")
+    p.add_argument("--overwrite", action="store_true",
+                   help=f"start over when --out holds the {JOURNAL_NAME} of another config (default: refuse)")
     p.add_argument("--no-report", action="store_true", help="skip report.html")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--merge", nargs="+", default=None, help="merge these shard output directories into --out")
@@ -332,11 +533,15 @@ _RUN_FLAGS = (("policy", "policy"), ("num", "num"), ("first_task", "first_task")
               ("workers", "workers"), ("seed", "seed"), ("report_samples", "report_samples"),
               ("blank_images", "blank_images"))
 _ENV_FLAGS = (("image_size", "image_size"), ("num_views", "num_views"), ("max_turns", "max_turns"))
+_SERVED_FLAGS = (("base_url", "base_url"), ("concurrency", "concurrency"), ("max_retries", "max_retries"),
+                 ("request_timeout", "request_timeout"), ("max_tokens", "max_tokens"), ("temperature", "temperature"))
 
 
 def config_from_args(a) -> EvalConfig:
     """An :class:`EvalConfig` from the YAML (if any) with the given flags on top (``--image-size``,
-    ``--num-views``, ``--max-turns`` set ``env.*``)."""
+    ``--num-views``, ``--max-turns`` set ``env.*``; ``--base-url``, ``--concurrency``, ``--max-retries``,
+    ``--request-timeout``, ``--max-tokens``, ``--temperature`` set ``served.*``; with no base URL given,
+    ``OPENAI_BASE_URL``)."""
     cfg = EvalConfig.from_yaml(a.config) if a.config else EvalConfig()
     for flag, name in _RUN_FLAGS:
         v = getattr(a, flag)
@@ -344,6 +549,11 @@ def config_from_args(a) -> EvalConfig:
             setattr(cfg, name, v)
     env = {name: getattr(a, flag) for flag, name in _ENV_FLAGS if getattr(a, flag) is not None}
     cfg.env = cfg.env.replace(**env)
+    for flag, name in _SERVED_FLAGS:
+        if getattr(a, flag) is not None:
+            setattr(cfg.served, name, getattr(a, flag))
+    if cfg.served.base_url is None and os.environ.get("OPENAI_BASE_URL"):
+        cfg.served.base_url = os.environ["OPENAI_BASE_URL"]
     if a.shard is not None:
         cfg.shard = f"{a.shard.index}/{a.shard.count}"
     if a.initializer is not None:
@@ -375,8 +585,10 @@ def main(argv=None) -> int:
             print((Path(a.out) / "results.md").read_text())
             return 0
         cfg = config_from_args(a)
-        result = evaluate(cfg, progress=not a.no_progress)
+        journal = Path(cfg.out) / JOURNAL_NAME
+        result = evaluate(cfg, progress=not a.no_progress, journal=journal, overwrite=a.overwrite, api_key=a.api_key)
         write_outputs(result, cfg.out, report=not a.no_report)
+        journal.unlink(missing_ok=True)  # the outputs hold every episode now
         print((Path(cfg.out) / "results.md").read_text())
         return 0
     except (GizmoError, OSError) as e:

@@ -5,6 +5,8 @@ of ADD-SB / diameter, rotation error and 3D IoU before and after refinement, and
 after each turn; and, for a sample of episodes, every turn's observation images, the action sent and the
 metrics it led to. The sampled episodes are re-rendered at full size by replaying their recorded action
 texts (:class:`trainers.policies.ScriptedPolicy`) in a fresh env, so the run itself may use small images.
+For a served policy (records with ``turn_log``) each turn also shows the raw reply, its token usage, latency
+and attempts, the header the run's request totals, and a table lists the transport failures (not scored).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from trainers.episodes import TaskSource, run_episode
-from trainers.tables import COLUMNS, HARD_COLUMNS, format_html
+from trainers.tables import COLUMNS, HARD_COLUMNS, format_html, html_table, scored_episodes
 
 __all__ = ["write_report", "svg_cdf", "svg_lines", "sample_episodes"]
 
@@ -109,6 +111,38 @@ def _fmt_metrics(m: dict) -> str:
             f"GIoU {m['giou_3d']:.3f} · rot {m['rotation_error_deg']:.1f}°")
 
 
+def _fmt_turn(t: dict) -> str:
+    """A served turn's reply line: tokens, latency, attempts, finish reason."""
+    def n(v):
+        return "?" if v is None else str(v)
+
+    bad = " · <b>no reply text (malformed)</b>" if t.get("malformed") else ""
+    return (f"reply: {n(t.get('prompt_tokens'))} prompt + {n(t.get('completion_tokens'))} completion tokens · "
+            f"{t['latency_s']:.2f} s · {t['attempts']} attempt(s) · finish {html.escape(str(t.get('finish_reason')))}{bad}")
+
+
+def _served_header(meta: dict) -> str:
+    s = meta.get("served")
+    parts = []
+    if s:
+        parts.append(f"Served model: {s['requests']} requests ({s['retries']} retries), "
+                     f"{s['prompt_tokens'] if s['prompt_tokens'] is not None else '?'} prompt + "
+                     f"{s['completion_tokens'] if s['completion_tokens'] is not None else '?'} completion tokens, mean latency "
+                     + (f"{s['mean_latency_s']:.2f} s" if s.get("mean_latency_s") is not None else "–")
+                     + f", {s['malformed_replies']} malformed repl{'y' if s['malformed_replies'] == 1 else 'ies'}; "
+                     f"concurrency {meta['config'].get('served', {}).get('concurrency', 1)}.")
+    if meta.get("transport_failures"):
+        parts.append(f"{meta['transport_failures']} episode(s) got no answer from the server (transport failures, listed "
+                     "below): not scored, left out of the table and plots.")
+    return f"<p>{html.escape(' '.join(parts))}</p>" if parts else ""
+
+
+def _failures_table(failed: list[dict]) -> str:
+    body = [([e["task_id"], e["initializer"], str(e["turns"]), e["transport_error"]], None) for e in failed]
+    return f"<h2>Transport failures ({len(failed)}, not scored)</h2>" + html_table(
+        ["task", "initializer", "turns answered", "error"], body)
+
+
 def _render_samples(out: Path, meta: dict, episodes: list[dict], picks: list[int]) -> list[str]:
     from PIL import Image
 
@@ -142,7 +176,8 @@ def _render_samples(out: Path, meta: dict, episodes: list[dict], picks: list[int
                 if t < len(rep["actions"]):
                     a = e["action_info"][t]
                     bad = "" if a["valid"] else f" <b>invalid: {html.escape(str(a['reason']))}</b>"
-                    parts.append(f"<pre>{html.escape(e['actions'][t])}</pre>{bad}<p class='m'>→ {_fmt_metrics(e['turn_metrics'][t])}</p>")
+                    served = (f"<p class='m'>{_fmt_turn(e['turn_log'][t])}</p>" if t < len(e.get("turn_log", ())) else "")
+                    parts.append(f"<pre>{html.escape(e['actions'][t])}</pre>{bad}{served}<p class='m'>→ {_fmt_metrics(e['turn_metrics'][t])}</p>")
                 parts.append("</div>")
             sections.append("\n".join(parts))
     finally:
@@ -157,6 +192,8 @@ def write_report(out: str | Path, meta: dict, rows: dict, episodes: list[dict]) 
     """
     out = Path(out)
     cfg, env = meta["config"], meta["config"]["env"]
+    failed = [e for e in episodes if "transport_error" in e]
+    episodes = scored_episodes(episodes)
     columns = HARD_COLUMNS if meta.get("hard") else COLUMNS
     inits = list(rows)
     plots = []
@@ -183,14 +220,17 @@ td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}} tr.after{{backgr
 {env['num_views']} view(s), invalid actions: {html.escape(env['invalid_action'])}; {meta['wall_s']:.1f} s with {meta['workers']} worker(s).
 ADD-SB compares the asset at the final pose with the same asset at the target (m); @k = ADD-SB below k × diameter;
 rotation error and Rot@5° on asymmetric objects; invalid = invalid actions / actions.</p>
+{_served_header(meta)}
 <h2>Results</h2>
 {format_html(rows, meta['policy'], columns)}
 <h2>Error distributions (before / after refinement) and error vs turn</h2>
 <div class="plots">{''.join(plots)}</div>
 <h2>Sample episodes ({len(samples)})</h2>
 <p>Re-rendered at {cfg['report_image_size']} px by replaying the recorded actions; each turn shows the observation
-the policy saw, the action it sent, and the metrics after the action.</p>
+the policy saw, the action it sent (a served model's raw reply, with its tokens, latency and attempts), and the
+metrics after the action.</p>
 {''.join(f'<section>{s}</section>' for s in samples)}
+{_failures_table(failed) if failed else ''}
 </body></html>"""
     path = out / "report.html"
     path.write_text(page)

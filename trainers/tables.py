@@ -1,7 +1,8 @@
 """The results table of an evaluation run: rows from episode records, cells, and the table as Markdown,
 HTML or CSV (one loop over the rows, three renderings).
 
-``table_rows(episodes)`` summarizes the episodes per initializer (and per data set) into a "before
+``table_rows(episodes)`` summarizes the scored episodes (:func:`scored_episodes`: all but a served policy's
+transport failures) per initializer (and per data set) into a "before
 refinement" row (the initial poses) and an "after" row (the final poses); :data:`COLUMNS` say which keys
 of a row the table shows and how each is printed (:func:`format_cell`). Pure functions: no files.
 """
@@ -18,7 +19,7 @@ from gizmo_gym.metrics import add_sb_success
 __all__ = [
     "COLUMNS", "HARD_COLUMNS", "CSV_KEYS", "ADD_SB_THRESHOLDS", "ROT_AT_DEG", "BEFORE_LABEL", "summarize", "table_rows",
     "format_cell", "table_lines", "markdown_table", "html_table", "format_markdown", "format_html", "csv_table",
-    "combined_markdown",
+    "combined_markdown", "scored_episodes",
 ]
 
 #: (key, header) of the results table, in order.
@@ -80,6 +81,12 @@ def summarize(metrics: list[dict], symmetric: list[bool], episodes: list[dict] |
     return row
 
 
+def scored_episodes(episodes: list[dict]) -> list[dict]:
+    """The episodes that count in the tables: all but those whose record holds ``transport_error`` (a served
+    policy's request that got no answer: not the model's failure, so not scored)."""
+    return [e for e in episodes if "transport_error" not in e]
+
+
 def _before_after(eps: list[dict]) -> dict:
     sym = [e["symmetric"] for e in eps]
     return {"before": summarize([e["initial_metrics"] for e in eps], sym),
@@ -87,7 +94,9 @@ def _before_after(eps: list[dict]) -> dict:
 
 
 def table_rows(episodes: list[dict]) -> dict:
-    """``{initializer: {"before", "after", "datasets": {name: {"before", "after"}}}}`` from episode records."""
+    """``{initializer: {"before", "after", "datasets": {name: {"before", "after"}}}}`` from episode records
+    (transport failures left out: :func:`scored_episodes`)."""
+    episodes = scored_episodes(episodes)
     out: dict = {}
     for name in dict.fromkeys(e["initializer"] for e in episodes):
         eps = [e for e in episodes if e["initializer"] == name]
@@ -176,15 +185,21 @@ def csv_table(rows: dict, policy: str) -> list[list]:
     return out
 
 
+def _run_label(meta: dict) -> str:
+    n = meta.get("transport_failures") or 0
+    return meta["policy"] + (f" ({n} transport failure{'s' if n != 1 else ''} not scored)" if n else "")
+
+
 def combined_markdown(runs: list[dict], columns=None) -> str:
     """One table over several runs (``results.json`` contents) on the same tasks: per initializer the
-    "before refinement" row once, then one row per policy (overall rows only)."""
+    "before refinement" row once, then one row per policy (overall rows only; a run with transport failures
+    says how many after its name)."""
     hard = any(r["meta"].get("hard") for r in runs)
     columns = columns or (HARD_COLUMNS if hard else COLUMNS)
     body = []
     for init in dict.fromkeys(i for r in runs for i in r["initializers"]):
         have = [r for r in runs if init in r["initializers"]]
         labelled = [(BEFORE_LABEL, have[0]["initializers"][init]["before"])]
-        labelled += [(r["meta"]["policy"], r["initializers"][init]["after"]) for r in have]
+        labelled += [(_run_label(r["meta"]), r["initializers"][init]["after"]) for r in have]
         body += [[init, label] + [format_cell(k, row.get(k)) for k, _ in columns] for label, row in labelled]
     return markdown_table(["initializer", "policy"] + [h for _, h in columns], body)
