@@ -260,6 +260,11 @@ def test_two_processes_roll_out_the_one_process_batch_between_them(grpo_runs):
     assert [(p["seeds"], p["rollouts"]) for p in it1["ranks"]] == [([7919, 7920], 4)]
     assert [(p["rank"], p["seeds"], p["rollouts"]) for p in its[0]["ranks"]] == [(0, [7919], 2), (1, [7920], 2)]
     assert one["global_step"] == two[0]["global_step"] == two[1]["global_step"] == 2
+    # held-out rewards: every process returns all 3 tasks x K, each task rolled out on one process only
+    expected = [0.0, 0.0625, 0.125, 0.1875, 0.25, 0.3125]
+    assert one["held_out"] == two[0]["held_out"] == two[1]["held_out"] == expected
+    assert one["held_out_resets"] == [555_000] * 2 + [555_001] * 2 + [555_002] * 2
+    assert [r["held_out_resets"] for r in two] == [[555_000] * 2 + [555_002] * 2, [555_001] * 2]
 
 
 @pytest.mark.slow

@@ -6,10 +6,12 @@
 ``grpo`` trains ``configs/grpo/tiny.yaml`` (``--set`` cuts it down) with the real env, or with ``--scripted`` a
 scripted env whose episodes last 3 turns on rank 0 and 1 turn elsewhere, and whose rewards make rank 0 reject
 its first group and rank 1 its first two (same-level), so the processes run different numbers of turns and
-sampling rounds. ``sft`` trains ``configs/sft/tiny.yaml`` on ``DATASET_DIR``. Each process writes
+sampling rounds (held-out task ``i`` has rewards ``i / 8 + j / 16``, one turn). ``sft`` trains
+``configs/sft/tiny.yaml`` on ``DATASET_DIR``. Each process writes
 ``OUT/rank{R}.json``: its TRL batch arguments, a hash of its parameters before and after training, the
 GRPO ``iteration_log`` and per sampler call the number of rollouts it got (``generate_calls``), the task seeds
-its envs reset on, each collected batch's ``num_items_in_batch`` beside this process's own action tokens, or
+its envs reset on in training, each collected batch's ``num_items_in_batch`` beside this process's own action
+tokens, the rewards of ``sample_rewards`` on 3 held-out tasks after training and the seeds it reset on, or
 for SFT a hash of each conversation of every micro-batch, its losses and per-parameter sums.
 """
 
@@ -39,10 +41,15 @@ def scripted_factory(rank: int, k: int):
     """The ``--scripted`` env pool of process ``rank`` (see the module docstring)."""
     from scripted_env import ScriptedEnvFactory
 
+    from gizmo_gym.sharding import SEED_STRIDE
+    from trainers.rollouts import HELD_OUT_SEED_BASE
+
     turns = 3 if rank == 0 else 1
     kept_from = 1 if rank == 0 else 2  # groups before this one (in reset order) are all on one reward level
 
     def plan(seed, j, history):
+        if HELD_OUT_SEED_BASE <= seed < SEED_STRIDE:  # held-out task i: rewards i / 8 + j / 16
+            return 1, (seed - HELD_OUT_SEED_BASE) / 8 + j / 16, None
         order = list(dict.fromkeys([s for _, s in history] + [seed]))  # this process's tasks in reset order
         mixed = order.index(seed) >= kept_from
         return turns, (0.25 + 0.5 * j if mixed else 0.5), None
@@ -54,6 +61,7 @@ def run_grpo(out: Path, model: str, scripted: bool, overrides: list[str]) -> dic
     from trainers.common import apply_overrides, set_torch_threads
     from trainers.config import load_config
     from trainers.grpo import GRPORunConfig, build_trainer
+    from trainers.rollouts import held_out_seeds
 
     cfg = apply_overrides(load_config(ROOT / "configs/grpo/tiny.yaml", GRPORunConfig),
                           [f"model={model}", f"output_dir={out / 'grpo'}", "init_sft_config=null", "eval_tasks=0",
@@ -82,9 +90,13 @@ def run_grpo(out: Path, model: str, scripted: bool, overrides: list[str]) -> dic
     trainer._batch_tensors = recorded
     before = param_hash(trainer.model)
     trainer.train()
+    resets = [s for _, s in envs.resets] if envs is not None else None
+    training_calls = list(calls)  # sample_rewards below calls the sampler too
+    held_out = trainer.sample_rewards(held_out_seeds(3))
     return {"before": before, "after": param_hash(trainer.model), "iteration_log": trainer.iteration_log,
-            "generate_calls": calls, "batches": batches, "global_step": trainer.state.global_step,
-            "resets": [s for _, s in envs.resets] if envs is not None else None,
+            "generate_calls": training_calls, "batches": batches, "global_step": trainer.state.global_step,
+            "resets": resets, "held_out": held_out,
+            "held_out_resets": [s for _, s in envs.resets][len(resets):] if envs is not None else None,
             "args": {k: getattr(trainer.args, k) for k in ("steps_per_generation", "gradient_accumulation_steps",
                                                            "generation_batch_size", "per_device_train_batch_size")}}
 
