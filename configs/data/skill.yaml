@@ -1,5 +1,5 @@
 # Expert SFT data of the skill diagnostic (configs/tasks/skill.yaml; docs/training.md "A skill from pixels").
-# Each conversation: `rotate z = -45` or `+45` (whichever undoes the start's turn), then `stop`.
+# Each conversation: `translate x = -0.5` or `+0.5` (whichever undoes the start's shift), then `stop`.
 # The observation shows what decides the sign at 56 px: the orthographic view along local z with only the
 # target's own points as thick white splats (cloud: target, cloud_color, point_radius), no asset surface, no
 # gizmo, no captions; the box outline stays.
@@ -19,8 +19,8 @@ env:                      # the env's options (gizmo_gym.env_config.EnvConfig; d
   captions: false
   cloud: target
   cloud_color: [255, 255, 255]
-  point_radius: 0.01      # 1 cm splats: the thin objects are drawn as solid bars at 56 px
-initializers: [yaw]
+  point_radius: 0.01      # 1 cm splats: the points are drawn as a solid shape at 56 px
+initializers: [shift]
 inject: false             # two turns: nothing to recover from
 history: full
 shard_size: 100

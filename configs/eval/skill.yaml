@@ -5,7 +5,7 @@
 tasks: configs/tasks/skill.yaml
 num: 48
 first_task: 0
-initializers: [stored]    # each task's own x0: the +-45 degree turn of the yaw initializer
+initializers: [stored]    # each task's own x0: the +-0.5 shift of the shift initializer
 seed: 0
 env:                      # the observation layout of configs/data/skill.yaml (checked by trainers.grpo)
   system_prompt: "Align the asset. Reply with one action tag: update_pose, switch_obs, permute_axis or stop."
@@ -19,7 +19,7 @@ env:                      # the observation layout of configs/data/skill.yaml (c
   captions: false
   cloud: target
   cloud_color: [255, 255, 255]
-  point_radius: 0.01      # 1 cm splats: the thin objects are drawn as solid bars at 56 px
+  point_radius: 0.01      # 1 cm splats: the points are drawn as a solid shape at 56 px
 report_image_size: 224
 report_samples: 4
 workers: 1

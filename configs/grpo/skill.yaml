@@ -16,7 +16,7 @@ curve_every: 2
 output_dir: runs/skill/grpo
 env:                      # the observation layout of configs/data/skill.yaml
   task_config: configs/tasks/skill.yaml
-  initializer: null       # each task's own x0 (the yaw initializer of the task config)
+  initializer: null       # each task's own x0 (the shift initializer of the task config)
   exclude_symmetric: false
   system_prompt: "Align the asset. Reply with one action tag: update_pose, switch_obs, permute_axis or stop."
   image_size: 56
@@ -29,7 +29,7 @@ env:                      # the observation layout of configs/data/skill.yaml
   captions: false
   cloud: target
   cloud_color: [255, 255, 255]
-  point_radius: 0.01      # 1 cm splats: the thin objects are drawn as solid bars at 56 px
+  point_radius: 0.01      # 1 cm splats: the points are drawn as a solid shape at 56 px
 iterations: 16
 eval_tasks: 0
 prompts_per_iteration: 4

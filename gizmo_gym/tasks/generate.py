@@ -103,8 +103,10 @@ def _check_initializer_config(c: InitializerConfig) -> None:
     check_real(p + "any6d_pct", c.any6d_pct, 0.0, 50.0, hi_open=True)
     check_int(p + "any6d_min_points", c.any6d_min_points, 1)
     check_real(p + "yaw_deg", c.yaw_deg, 1.0, 180.0)
-    if c.yaw_axis not in YAW_AXES:
-        raise TaskConfigError(f"{p}yaw_axis: expected one of {list(YAW_AXES)}, got {c.yaw_axis!r}")
+    check_real(p + "shift_rel", c.shift_rel, 0.0, 1.0, lo_open=True)
+    for k in ("yaw_axis", "shift_axis"):
+        if getattr(c, k) not in YAW_AXES:
+            raise TaskConfigError(f"{p}{k}: expected one of {list(YAW_AXES)}, got {getattr(c, k)!r}")
 
 
 @dataclass

@@ -22,6 +22,9 @@ One diagnostic distribution, not in the paper (``DIAGNOSTIC_INITIALIZERS``):
   uniform), centre and size exact: ``R0 = R* Rot(axis, ±yaw_deg)``. The one right edit is
   ``rotate <axis> = ∓yaw_deg``; its sign is visible only in the images, so a policy that ignores them gets it
   right half the time (the skill task family of ``configs/tasks/skill.yaml``, docs/training.md).
+- ``shift``: the target moved along its own local ``shift_axis`` by exactly ``+shift_rel`` or ``-shift_rel`` of its
+  size on that axis (sign uniform), rotation and size exact. The one right edit is ``translate <axis> = ∓shift_rel``
+  (the interface's translation is a fraction of the current size); again the sign is in the images only.
 
 Every result is clipped into the pose bounds of ``gizmo_gym.pose`` (sizes in ``[SIZE_MIN_M, SIZE_MAX_M]``).
 """
@@ -41,7 +44,7 @@ __all__ = ["INITIALIZERS", "DIAGNOSTIC_INITIALIZERS", "ALL_INITIALIZERS", "Initi
 #: Names accepted by ``make_initial_pose``.
 INITIALIZERS: tuple[str, ...] = ("random", "boxer", "any6d", "sam3d")
 #: Diagnostic distributions (not in the paper; never part of the paper's mixes and statistics).
-DIAGNOSTIC_INITIALIZERS: tuple[str, ...] = ("yaw",)
+DIAGNOSTIC_INITIALIZERS: tuple[str, ...] = ("yaw", "shift")
 #: Every name ``make_initial_pose`` accepts.
 ALL_INITIALIZERS: tuple[str, ...] = INITIALIZERS + DIAGNOSTIC_INITIALIZERS
 YAW_AXES = ("x", "y", "z")
@@ -65,6 +68,8 @@ class InitializerConfig:
         sam3d_log_scale: ``sam3d``: std of the per-axis log-size residual.
         yaw_deg: ``yaw``: the rotation angle (degrees, 1 to 180).
         yaw_axis: ``yaw``: the local axis turned about (``x``, ``y`` or ``z``).
+        shift_rel: ``shift``: the offset, in units of the target's size along ``shift_axis`` (0 to 1).
+        shift_axis: ``shift``: the local axis moved along (``x``, ``y`` or ``z``).
     """
 
     random_rot_deg: float = 180.0
@@ -80,6 +85,8 @@ class InitializerConfig:
     sam3d_log_scale: float = 0.05
     yaw_deg: float = 45.0
     yaw_axis: str = "z"
+    shift_rel: float = 0.5
+    shift_axis: str = "x"
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "InitializerConfig":
@@ -170,6 +177,10 @@ def make_initial_pose(name: str, target: PoseState, rng: np.random.Generator, *,
         axis = np.eye(3)[YAW_AXES.index(cfg.yaw_axis)]
         sign = 1.0 if rng.integers(2) else -1.0
         return _pose(p, r @ axis_angle_matrix(axis, sign * np.deg2rad(cfg.yaw_deg)), s)
+    if name == "shift":
+        k = YAW_AXES.index(cfg.shift_axis)
+        sign = 1.0 if rng.integers(2) else -1.0
+        return _pose(p + r[:, k] * (sign * cfg.shift_rel * s[k]), r, s)
     raise TaskError(f"initializer: unknown name {name!r}; expected one of {list(ALL_INITIALIZERS)}")
 
 

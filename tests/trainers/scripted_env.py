@@ -18,7 +18,7 @@ LONG_PROMPT = "Turn note: " + " ".join(f"w{i}" for i in range(300))
 
 
 class ScriptedEnv:
-    """One env of the pool: the reset/step/``unwrapped.task`` surface the GRPO rollout loop uses."""
+    """One env of the pool: the reset/step/``conversation``/``unwrapped.task`` surface the GRPO rollout loop uses."""
 
     def __init__(self, slot: int, factory: "ScriptedEnvFactory"):
         self.slot, self.factory = slot, factory
@@ -38,6 +38,12 @@ class ScriptedEnv:
         self.turn = 0
         self.plan = self.factory.plan(seed, self.slot % self.factory.k, history)
         return self._obs(), {}
+
+    def conversation(self, observations, actions, *, train=None, as_pil=True):
+        """The real env's conversation builder, with its default options."""
+        from gizmo_gym.conversation import build_conversation
+
+        return build_conversation(observations, actions, train=train, as_pil=as_pil)
 
     def step(self, text: str):
         self.turn += 1
