@@ -190,3 +190,4 @@ def test_the_journal_of_a_multi_worker_run_resumes_too(task_dir, tmp_path):
     assert resumed["meta"]["resumed_episodes"] == 1
     assert comparable(resumed["episodes"]) == comparable(straight["episodes"])
     assert len(Journal(journal, run_identity(cfg)).done) == 4
+    assert len(journal.read_text().splitlines()) == 1 + 4  # the journaled episode was not run again

@@ -52,6 +52,7 @@ class ScriptedServer:
         self.respond = respond
         self.requests: list[dict] = []
         self.statuses: list[int] = []
+        self.keys: list[str] = []
         self.lock = threading.Lock()
         outer = self
 
@@ -61,6 +62,7 @@ class ScriptedServer:
                 with outer.lock:
                     item = outer.respond(body) if outer.respond else outer.script.pop(0) if outer.script else 503
                     outer.requests.append(body)
+                    outer.keys.append(self.headers.get("authorization", ""))
                     outer.statuses.append(item if isinstance(item, int) else 200)
                 if isinstance(item, int):
                     data = json.dumps({"error": {"message": f"scripted {item}", "type": "server_error"}}).encode()
@@ -207,6 +209,10 @@ def test_a_request_failing_every_retry_is_a_transport_failure_left_out_of_the_sc
     assert "1 episode(s) got no answer from the server" in (tmp_path / "results.md").read_text()
     page = (tmp_path / "report.html").read_text()
     assert "Transport failures (1, not scored)" in page and "after 3 attempt(s)" in page
+    from trainers.evaluate import combine_markdown
+
+    rows = [line for line in combine_markdown([tmp_path]).splitlines() if "openai:" in line]
+    assert rows and rows[0].startswith("| random | openai:scripted-model (1 transport failure not scored) | 1 |")
 
 
 def test_a_transport_failure_runs_again_on_resume_and_only_it(task_dir, expert_run, tmp_path):
@@ -233,6 +239,24 @@ def test_a_refused_key_stops_the_run(task_dir, tmp_path, capsys):
                      "--base-url", srv.url, "--api-key", "k", "--no-progress", "--out", str(tmp_path)])
     assert code == 2 and "the server refused the run" in capsys.readouterr().err
     assert (tmp_path / "episodes.partial.jsonl").is_file() and not (tmp_path / "results.json").exists()
+
+
+def test_the_cli_takes_the_url_from_the_env_and_never_writes_the_key(task_dir, expert_run, tmp_path, monkeypatch):
+    a, b = expert_run
+    with ScriptedServer([*a["actions"], *b["actions"]]) as srv:
+        monkeypatch.setenv("OPENAI_BASE_URL", srv.url)
+        monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+        code = main(["--policy", "openai:m", "--tasks", str(task_dir), "--initializer", "random", "--image-size", "32",
+                     "--max-turns", "4", "--api-key", "secret-k", "--concurrency", "2", "--max-tokens", "77",
+                     "--no-progress", "--out", str(tmp_path)])
+    assert code == 0 and set(srv.keys) == {"Bearer secret-k"}
+    assert {r["max_completion_tokens"] for r in srv.requests} == {77} and {r["model"] for r in srv.requests} == {"m"}
+    meta = json.loads((tmp_path / "results.json").read_text())["meta"]
+    assert meta["config"]["served"]["base_url"] == srv.url and meta["config"]["served"]["concurrency"] == 2
+    assert meta["served"]["requests"] == len(srv.requests) > 2  # (two slots share the script: any split)
+    for f in tmp_path.rglob("*"):
+        assert not f.is_file() or b"secret-k" not in f.read_bytes(), f
+    assert not (tmp_path / "episodes.partial.jsonl").exists()
 
 
 def test_a_reply_without_text_is_the_envs_invalid_action_not_a_failure(task_dir, expert_run):
