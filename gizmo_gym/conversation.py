@@ -22,7 +22,8 @@ import numpy as np
 
 from gizmo_gym import pose as _pose
 
-__all__ = ["SYSTEM_PROMPT", "instruction_text", "observation_images", "build_conversation", "user_content"]
+__all__ = ["SYSTEM_PROMPT", "instruction_text", "observation_images", "build_conversation", "user_content",
+           "image_data_url", "openai_messages"]
 
 SYSTEM_PROMPT = f"""You align a 3D asset to a real RGB-D capture by operating a 3D editor's gizmo.
 Each turn you see the capture and renders of the scene point cloud with the asset at its current pose,
@@ -121,3 +122,63 @@ def build_conversation(
 
         images = [Image.fromarray(np.asarray(im)) for im in images]
     return {"messages": messages, "images": images}
+
+
+def image_data_url(image) -> str:
+    """An image (``PIL.Image`` or uint8 ``(H, W, 3)`` array) as a ``data:image/png;base64,...`` URL."""
+    import base64
+    import io
+
+    from PIL import Image
+
+    if not isinstance(image, Image.Image):
+        image = Image.fromarray(np.asarray(image, dtype=np.uint8))
+    buf = io.BytesIO()
+    image.save(buf, format="PNG")
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def openai_messages(messages: Sequence[Mapping], images: Sequence, *, encode=image_data_url,
+                    text_as_string: bool = True) -> list[dict]:
+    """Messages of :func:`build_conversation` as OpenAI chat-completions messages (the format of served VLMs
+    and of SkyRL's multimodal envs).
+
+    A user turn becomes its parts in order: ``{"type": "text"}`` stays, each ``{"type": "image"}`` becomes
+    ``{"type": "image_url", "image_url": {"url": encode(next image)}}``. System and assistant turns become plain
+    text (``text_as_string``) or keep their text parts. Other keys (the ``train`` flag) are dropped.
+
+    Raises:
+        ValueError: the image parts and ``images`` differ in number, a non-user turn holds an image, or a part
+            type is unknown.
+    """
+    out, it, used = [], iter(images), 0
+    for m in messages:
+        role, content = m["role"], m["content"]
+        if isinstance(content, str):
+            out.append({"role": role, "content": content})
+            continue
+        if role != "user":
+            bad = sorted({str(p.get("type")) for p in content} - {"text"})
+            if bad:
+                raise ValueError(f"a {role} message may hold text parts only, got {bad}")
+            text = "".join(p.get("text", "") for p in content)
+            out.append({"role": role, "content": text if text_as_string else
+                        [{"type": "text", "text": p["text"]} for p in content]})
+            continue
+        parts = []
+        for p in content:
+            if p.get("type") == "text":
+                parts.append({"type": "text", "text": p["text"]})
+            elif p.get("type") == "image":
+                try:
+                    im = next(it)
+                except StopIteration:
+                    raise ValueError(f"the messages have more image parts than the {len(images)} images") from None
+                used += 1
+                parts.append({"type": "image_url", "image_url": {"url": encode(im)}})
+            else:
+                raise ValueError(f"unknown content part type {p.get('type')!r}")
+        out.append({"role": "user", "content": parts})
+    if used != len(images):
+        raise ValueError(f"{len(images)} images for {used} image parts")
+    return out

@@ -29,10 +29,8 @@ server's ``usage``; None where it sends none), ``latency_s`` (of the request tha
 from __future__ import annotations
 
 import asyncio
-import base64
 import concurrent.futures
 import hashlib
-import io
 import os
 import random
 import threading
@@ -41,6 +39,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from gizmo_gym.config import check_int, check_real
+from gizmo_gym.conversation import image_data_url
+from gizmo_gym.conversation import openai_messages as _openai_messages
 from gizmo_gym.errors import ConfigError
 from trainers.policies import Policy, PolicyError, PolicyInput
 
@@ -112,58 +112,20 @@ class TransportError(PolicyError):
 # messages
 
 
-def png_data_url(image) -> str:
-    """A PIL image as a ``data:image/png;base64,...`` URL."""
-    buf = io.BytesIO()
-    image.save(buf, format="PNG")
-    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
-
-
-def _text(content) -> str:
-    if isinstance(content, str):
-        return content
-    return "".join(p.get("text", "") for p in content if p.get("type") == "text")
+png_data_url = image_data_url
+"""A PIL image as a ``data:image/png;base64,...`` URL (``gizmo_gym.conversation.image_data_url``)."""
 
 
 def openai_messages(messages: Sequence[dict], images: Sequence, encode: Callable = png_data_url) -> list[dict]:
-    """The env's chat messages as OpenAI chat-completions messages.
-
-    System and assistant turns become plain text; a user turn becomes a list of parts in order:
-    ``{"type": "text"}`` stays, each ``{"type": "image"}`` becomes ``{"type": "image_url", "image_url":
-    {"url": encode(next image)}}``. Other keys of a message (the env's ``train`` flag) are dropped.
+    """The env's chat messages as OpenAI chat-completions messages (``gizmo_gym.conversation.openai_messages``).
 
     Raises:
         PolicyError: the image parts and ``images`` differ in number, or a part type is unknown.
     """
-    out, it, used = [], iter(images), 0
-    for m in messages:
-        role, content = m["role"], m["content"]
-        if isinstance(content, str):
-            out.append({"role": role, "content": content})
-            continue
-        if role != "user":
-            bad = sorted({str(p.get("type")) for p in content} - {"text"})
-            if bad:
-                raise PolicyError(f"a {role} message may hold text parts only, got {bad}")
-            out.append({"role": role, "content": _text(content)})
-            continue
-        parts = []
-        for p in content:
-            if p.get("type") == "text":
-                parts.append({"type": "text", "text": p["text"]})
-            elif p.get("type") == "image":
-                try:
-                    im = next(it)
-                except StopIteration:
-                    raise PolicyError(f"the messages have more image parts than the {len(images)} images") from None
-                used += 1
-                parts.append({"type": "image_url", "image_url": {"url": encode(im)}})
-            else:
-                raise PolicyError(f"unknown content part type {p.get('type')!r}")
-        out.append({"role": "user", "content": parts})
-    if used != len(images):
-        raise PolicyError(f"{len(images)} images for {used} image parts")
-    return out
+    try:
+        return _openai_messages(messages, images, encode=encode)
+    except ValueError as e:
+        raise PolicyError(str(e)) from None
 
 
 # --------------------------------------------------------------------------------------------------

@@ -39,9 +39,7 @@ then calls ``init`` / ``step`` on its event-loop thread instead of a thread pool
 
 from __future__ import annotations
 
-import base64
 import functools
-import io
 import threading
 from typing import Any, Mapping, Sequence
 
@@ -56,6 +54,7 @@ except ImportError as e:  # pragma: no cover - the message is the point
     raise ImportError(f"gizmo_gym.integrations.skyrl needs skyrl-gym ({e}): pip install 'gizmo-gym[skyrl]'") from e
 
 from gizmo_gym.config import check_int, from_dict
+from gizmo_gym.conversation import image_data_url, openai_messages
 from gizmo_gym.env_config import EnvConfig, make_env
 from gizmo_gym.errors import ConfigError
 
@@ -82,26 +81,18 @@ def _check_thread() -> None:
 
 def image_part(image: np.ndarray) -> dict:
     """An OpenAI ``image_url`` content part holding ``image`` (uint8 HxWx3) as a base64 PNG data URI."""
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buf, format="PNG")
-    return {"type": "image_url", "image_url": {"url": "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")}}
+    return {"type": "image_url", "image_url": {"url": image_data_url(image)}}
 
 
 def openai_message(message: Mapping, images: Sequence[np.ndarray]) -> dict:
     """One message of ``gizmo_gym.conversation.build_conversation`` (``{"type": "image"}`` placeholders) as an
-    OpenAI chat message: its text parts kept, its placeholders filled from ``images`` in order.
+    OpenAI chat message: its text parts kept, its placeholders filled from ``images`` in order
+    (``gizmo_gym.conversation.openai_messages``).
 
     Raises:
         ValueError: ``images`` does not hold one image per placeholder.
     """
-    slots = [p for p in message["content"] if p["type"] == "image"]
-    if len(slots) != len(images):
-        raise ValueError(f"{message['role']} message has {len(slots)} image parts for {len(images)} images")
-    it = iter(images)
-    content = [image_part(next(it)) if p["type"] == "image" else {"type": "text", "text": p["text"]} for p in message["content"]]
-    return {"role": message["role"], "content": content}
+    return openai_messages([message], images, text_as_string=False)[0]
 
 
 def _plain(env_config: Mapping | None) -> dict:
