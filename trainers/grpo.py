@@ -140,8 +140,8 @@ def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> d
     eval_cfg = _eval_config(cfg) if cfg.eval_config else None
     start, selection = cfg.model, None
     if cfg.init_select is not None and model is None:
-        start, selection = heldout.select_start(Path(cfg.model).parent, eval_cfg, cfg.init_select)
-        start = str(start)
+        start, selection = heldout.select_start_once(Path(cfg.model).parent, eval_cfg, cfg.init_select,
+                                                     Path(cfg.output_dir) / "init_select.json")
         print(f"== GRPO starts from {start} (validation reward nearest {cfg.init_select.target_reward})")
         model, processor = load_model(start, cfg.dtype, cfg.attn_implementation), load_processor(start)
     if model is None:
@@ -179,10 +179,11 @@ def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> d
         "final_dir": str(final),
         "held_out_reward": {"tasks": len(held_out), "before": held_before, "after": held_after},
     }
-    if eval_cfg is not None:
-        summary["heldout"] = _heldout_table(cfg, eval_cfg, start, final, curve, selection)
-    Path(cfg.output_dir).mkdir(parents=True, exist_ok=True)
-    Path(cfg.output_dir, "metrics.json").write_text(json.dumps(summary, indent=2, default=float))
+    if trainer.accelerator.is_main_process:  # with several processes only the main one scores and writes
+        if eval_cfg is not None:
+            summary["heldout"] = _heldout_table(cfg, eval_cfg, start, final, curve, selection)
+        Path(cfg.output_dir).mkdir(parents=True, exist_ok=True)
+        Path(cfg.output_dir, "metrics.json").write_text(json.dumps(summary, indent=2, default=float))
     its = trainer.iteration_log
     if its:
         print(f"== done: {len(its)} iterations in {wall:.1f} s; reward {its[0]['reward_mean']:.3f} -> "

@@ -30,7 +30,7 @@ from gizmo_gym.config import check_int, check_real
 from gizmo_gym.errors import ConfigError, GizmoError
 from trainers.evaluate import EvalConfig, evaluate, write_outputs
 
-__all__ = ["InitSelection", "ROWS", "score", "sft_checkpoints", "select_start", "HeldOutCurve", "plot_curve",
+__all__ = ["InitSelection", "ROWS", "score", "sft_checkpoints", "select_start", "select_start_once", "HeldOutCurve", "plot_curve",
            "table_markdown", "combine_runs", "main"]
 
 #: The rows of the final table, in order (``start`` / ``final`` are the run's checkpoints).
@@ -59,6 +59,7 @@ class InitSelection:
 
 
 def _reward_stats(episodes: list[dict]) -> dict:
+    episodes = [e for e in episodes if not e.get("transport_error")]  # a served policy's lost requests: unscored
     r = [float(e["reward"]) for e in episodes]
     n = len(r)
     mean = sum(r) / n if n else float("nan")
@@ -112,6 +113,22 @@ def select_start(sft_dir: str | Path, cfg: EvalConfig, sel: InitSelection) -> tu
     return Path(rows[best]["checkpoint"]), rows
 
 
+def select_start_once(sft_dir: str | Path, cfg: EvalConfig, sel: InitSelection, record: str | Path) -> tuple[str, list]:
+    """:func:`select_start` on the main process, written to ``record`` (JSON); the other processes of a
+    multi-process run wait for it and read the same choice."""
+    from accelerate import PartialState
+
+    state = PartialState()
+    record = Path(record)
+    with state.main_process_first():
+        if state.is_main_process:
+            start, rows = select_start(sft_dir, cfg, sel)
+            record.parent.mkdir(parents=True, exist_ok=True)
+            record.write_text(json.dumps({"start": str(start), "selection": sel.__dict__, "rows": rows}, indent=1))
+        got = json.loads(record.read_text())
+    return got["start"], got["rows"]
+
+
 class HeldOutCurve:
     """Greedy held-out reward of the model being trained, every ``every`` GRPO iterations (and before the
     first): a ``transformers.TrainerCallback`` built by :meth:`callback`."""
@@ -143,11 +160,11 @@ class HeldOutCurve:
 
         class _Callback(TrainerCallback):
             def on_train_begin(self, args, state, control, model=None, **kw):
-                if not curve.points and state.global_step == 0:
+                if state.is_world_process_zero and not curve.points and state.global_step == 0:
                     curve.measure(model, 0)
 
             def on_step_end(self, args, state, control, model=None, **kw):
-                if state.global_step % curve.steps_per_iteration == 0:
+                if state.is_world_process_zero and state.global_step % curve.steps_per_iteration == 0:
                     it = state.global_step // curve.steps_per_iteration
                     if it % curve.every == 0 or state.global_step >= state.max_steps:
                         curve.measure(model, it)

@@ -221,15 +221,8 @@ def build_trainer(cfg: SFTRunConfig, train_dataset=None, model=None, processor=N
                            peft_config=cfg.lora.to_peft(), callbacks=callbacks)
 
 
-def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
-    """Run SFT end to end; returns a summary (steps, losses, supervised-token share, trainable parameters, time).
-
-    The model and processor are saved to ``output_dir/final`` and the summary to ``output_dir/metrics.json``.
-    """
-    from trainers.budget import check_run  # refuses a run whose worst-case episode exceeds max_length / the context
-    check_run(cfg, train_dataset=train_dataset)
-    t0 = time.perf_counter()
-    set_torch_threads(cfg.torch_threads)
+def _make_dataset(cfg: SFTRunConfig, train_dataset) -> None:
+    """Record the scripted warm-up set, or generate the expert set of ``data_config``, when ``dataset`` is missing."""
     if train_dataset is None and cfg.scripted_warmup is not None and not Path(cfg.dataset).exists():
         print(f"== recording {cfg.scripted_warmup.episodes} scripted warm-up episodes into {cfg.dataset}")
         scripted_warmup_dataset(cfg.scripted_warmup).save_to_disk(cfg.dataset)
@@ -239,7 +232,23 @@ def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
 
         print(f"== expert data: {cfg.data_config} -> {cfg.dataset}")
         generate(load_config(cfg.data_config, DataConfig), cfg.dataset)
-    if train_dataset is None:  # what the policy is taught to see, for trainers.grpo's start check
+
+
+def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
+    """Run SFT end to end; returns a summary (steps, losses, supervised-token share, trainable parameters, time).
+
+    The model and processor are saved to ``output_dir/final`` and the summary to ``output_dir/metrics.json``.
+    """
+    from trainers.budget import check_run  # refuses a run whose worst-case episode exceeds max_length / the context
+    check_run(cfg, train_dataset=train_dataset)
+    from accelerate import PartialState
+
+    t0 = time.perf_counter()
+    set_torch_threads(cfg.torch_threads)
+    state = PartialState()  # with several processes only the main one writes files
+    with state.main_process_first():  # the main process makes the data; the others then find it complete
+        _make_dataset(cfg, train_dataset)
+    if train_dataset is None and state.is_main_process:  # what the policy is taught to see (trainers.layout)
         from trainers.layout import write_data_layout
 
         write_data_layout(cfg, cfg.output_dir)
@@ -253,7 +262,7 @@ def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
         print(f"== resuming from {resume}")
     result = trainer.train(resume_from_checkpoint=resume)
     final = save_final(trainer, cfg.output_dir)
-    if Path(cfg.output_dir, "data_layout.json").is_file():
+    if state.is_main_process and Path(cfg.output_dir, "data_layout.json").is_file():
         shutil.copy(Path(cfg.output_dir, "data_layout.json"), final / "data_layout.json")
     history = trainer.state.log_history
     summary = {
@@ -267,7 +276,8 @@ def train(cfg: SFTRunConfig, train_dataset=None) -> dict:
         "wall_s": time.perf_counter() - t0,
         "final_dir": str(final),
     }
-    Path(cfg.output_dir, "metrics.json").write_text(json.dumps(summary, indent=2))
+    if state.is_main_process:
+        Path(cfg.output_dir, "metrics.json").write_text(json.dumps(summary, indent=2))
     print(f"== done: {summary['global_step']} steps, loss {summary['loss_curve'][:1]} -> {summary['loss_curve'][-1:]}, "
           f"{summary['wall_s']:.1f} s; model in {final}")
     return summary
