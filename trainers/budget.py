@@ -468,6 +468,13 @@ def _sft_env(cfg) -> tuple[EnvConfig, str, bool, int | None, str]:
         return env, f"{cfg.dataset}/manifest.json", True, window, data.get("history", "full")
     if cfg.scripted_warmup is not None:
         return cfg.scripted_warmup.env, "scripted_warmup.env", True, None, "full"
+    if getattr(cfg, "data_config", None) is not None:  # the set SFT generates first
+        from expert.data_config import DataConfig
+        from trainers.config import load_config
+
+        data = load_config(cfg.data_config, DataConfig).validate()
+        return data.env, f"{cfg.data_config} (data_config: the set is generated first)", True, data.env.image_history, \
+            data.history
     return EnvConfig(), (f"EnvConfig defaults (an assumption: {cfg.dataset} has no expert.generate manifest "
                          "on this machine)"), False, None, "full"
 

@@ -6,13 +6,15 @@
 #       -m trainers.grpo --config configs/grpo/qwen2_5_vl_3b.yaml
 model: runs/sft_qwen2_5_vl_3b/final   # or a hub id, e.g. Qwen/Qwen2.5-VL-3B-Instruct
 output_dir: runs/grpo_qwen2_5_vl_3b
-env:                          # the env's options (gizmo_gym.env_config.EnvConfig; docs/env.md)
+env:                          # the env's options (gizmo_gym.env_config.EnvConfig; docs/env.md); the observation
+                              # layout is configs/data/default.yaml's (the SFT data): trainers.grpo checks it
   initializer: boxer          # train on the initializer used at inference (paper Table 3)
   max_turns: 12
   num_views: 4
   aux_views: 0
   ortho: true
-  image_size: 448
+  image_size: 336             # the paper's full history h_t fits 32,768 tokens at 336 px, not at 448 (--plan;
+                              # docs/training.md "Token budget")
   invalid_action: terminate
   exclude_symmetric: true
 lora:
@@ -29,7 +31,7 @@ max_completion_length: 32768
 max_sampling_rounds: 8
 num_iterations: 2
 optimizer_steps_per_epoch: 4
-per_device_train_batch_size: 4
+per_device_train_batch_size: 2   # 40 prompts x 8 on 8 processes: 40 rollouts a rank, 20 micro-batches, 4 steps
 learning_rate: 1.0e-6
 lr_scheduler_type: constant
 epsilon: 0.2

@@ -36,7 +36,7 @@ prompts_per_iteration: 4
 num_generations: 8
 temperature: 0.7
 max_new_tokens_per_turn: 32
-max_completion_length: 256
+max_completion_length: 512      # worst case 324 tokens after the first prompt (`--plan`)
 max_sampling_rounds: 3
 num_iterations: 2
 optimizer_steps_per_epoch: 1

@@ -3,6 +3,7 @@
 # (add `deepspeed: configs/sft/ds_zero2.json` for ZeRO-2; full fine-tuning: lora.enabled false).
 model: Qwen/Qwen2.5-VL-3B-Instruct
 dataset: runs/expert_full
+data_config: configs/data/default.yaml   # generated first when runs/expert_full is missing or incomplete
 output_dir: runs/sft_qwen2_5_vl_3b
 lora:
   enabled: true
@@ -16,8 +17,8 @@ warmup_steps: 100
 num_train_epochs: 2
 max_steps: -1
 per_device_train_batch_size: 1
-gradient_accumulation_steps: 8
-max_length: null          # 12 turns x up to 4 views of 448 px fit in Qwen2.5-VL's context; never cut late turns
+global_batch_size: 64     # conversations per optimizer step for the whole job (accumulation = 64 / processes)
+max_length: null          # 12 turns x 4 views of 336 px (< 32k tokens) fit Qwen2.5-VL's context; never cut late turns
 logging_steps: 10
 save_steps: 500
 save_total_limit: 3

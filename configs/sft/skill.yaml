@@ -9,10 +9,10 @@ lora:
 learning_rate: 1.0e-3
 lr_scheduler_type: cosine
 warmup_steps: 10
-max_steps: 500
+max_steps: 150           # held-out sign accuracy in a trial run: 0.56 (chance) at 50 steps, 0.98 at 100, 1.0 at 150
 per_device_train_batch_size: 8
 logging_steps: 25
-save_steps: 50            # every checkpoint is a candidate start for GRPO (init_select)
+save_steps: 10            # every checkpoint is a candidate start for GRPO (init_select)
 save_total_limit: null
 resume: true
 seed: 0

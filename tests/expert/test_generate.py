@@ -157,7 +157,7 @@ def test_data_configs_nest_the_env_options():
     assert tiny.env == EnvConfig(image_size=112, max_turns=12, num_views=1, ortho=True)
     assert (tiny.num, tiny.shard_size, tiny.history, tiny.inject_prob) == (8, 4, "full", 0.35)
     default = DataConfig.from_yaml(ROOT / "configs/data/default.yaml")
-    assert default.env == EnvConfig(image_size=448) and (default.num, default.shard_size, default.workers) == (2000, 32, 2)
+    assert default.env == EnvConfig(image_size=336, num_views=4) and (default.num, default.shard_size, default.workers) == (2000, 32, 2)
     no_context = DataConfig.from_yaml(ROOT / "configs/data/no_context.yaml")
     assert no_context.history == "none" and no_context.env == EnvConfig(image_size=448)
 

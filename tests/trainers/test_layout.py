@@ -72,3 +72,20 @@ def test_grpo_train_checks_the_start_before_loading_it(data, tmp_path, monkeypat
     cfg = GRPORunConfig(model=str(start), output_dir=str(tmp_path / "g"), env=RolloutEnvConfig(image_size=48))
     with pytest.raises(ConfigError, match="image_size: 32 \\(data\\) vs 48 \\(env\\)"):
         G.train(cfg)
+
+
+@pytest.mark.parametrize("data, grpo, ev", [
+    ("configs/data/default.yaml", "configs/grpo/qwen2_5_vl_3b.yaml", None),
+    ("configs/data/skill.yaml", "configs/grpo/skill.yaml", "configs/eval/skill.yaml"),
+])
+def test_shipped_recipes_use_one_layout_from_data_to_rl(data, grpo, ev):
+    """The data a recipe's SFT trains on shows the policy what its GRPO rollouts (and its evaluation) show."""
+    from expert.data_config import DataConfig
+    from trainers.config import load_config
+    from trainers.evaluate import EvalConfig
+    from trainers.grpo_trainer import GRPORunConfig
+
+    layout = load_config(data, DataConfig).validate().env.layout()
+    assert load_config(grpo, GRPORunConfig).env.layout() == layout
+    if ev is not None:
+        assert load_config(ev, EvalConfig).validate().env.layout() == layout
