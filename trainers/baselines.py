@@ -120,7 +120,7 @@ class ExpertBaseline(BaselinePolicy):
         return self.expert.act(state, task.target, int(obs.info["turns_left"]), task.symmetry)
 
 
-def make_policy(name: str, seed: int = 0) -> Policy:
+def make_policy(name: str, seed: int = 0, max_new_tokens: int = 96) -> Policy:
     """A policy from its CLI name: ``noop``, ``random``, ``expert``, ``icp`` (multi-hypothesis),
     ``icp-single`` (from ``x0`` only), ``hf:PATH`` (:meth:`trainers.policies.VLMPolicy.from_pretrained`) or
     ``openai:MODEL`` (:class:`trainers.served.ServedPolicy`: ``OPENAI_BASE_URL`` / ``OPENAI_API_KEY``, the
@@ -142,7 +142,7 @@ def make_policy(name: str, seed: int = 0) -> Policy:
     if name.startswith("hf:") and len(name) > 3:
         from trainers.policies import VLMPolicy
 
-        return VLMPolicy.from_pretrained(name[3:], seed=seed)
+        return VLMPolicy.from_pretrained(name[3:], seed=seed, max_new_tokens=max_new_tokens)
     if name.startswith("openai:") and len(name) > 7:
         import os
 

@@ -101,6 +101,7 @@ class EvalConfig:
         shard: ``"I/N"``: evaluate only blocks ``b`` with ``b % N == I``; merge shards with ``--merge``.
         blank_images: every image the policy sees is a constant grey image (the same episodes otherwise): the
             control for "does the policy use its images" (meaningful for ``hf:`` policies).
+        max_new_tokens: per-turn token cap of ``hf:`` policies (an action is well under 96 tokens).
         served: how an ``openai:MODEL`` policy reaches its server (:class:`trainers.served.ServedConfig`:
             ``base_url``, ``concurrency``, ``max_retries``, ``request_timeout``, ``max_tokens``, ...); the API
             key is never part of the config (``--api-key`` or ``OPENAI_API_KEY``).
@@ -123,6 +124,7 @@ class EvalConfig:
     workers: int = 1
     shard: str | None = None
     blank_images: bool = False
+    max_new_tokens: int = 96
     served: ServedConfig = field(default_factory=ServedConfig)
     report_samples: int = 6
     report_image_size: int = 448
@@ -157,6 +159,7 @@ class EvalConfig:
         if is_served(self.policy) and self.workers != 1:
             raise ConfigError(f"workers: an openai: policy runs its episodes concurrently in one process (set "
                               f"served.concurrency / --concurrency instead), got workers {self.workers}")
+        check_int("max_new_tokens", self.max_new_tokens, 1, 4096)
         if self.report_samples < 0:
             raise ConfigError(f"report_samples: expected an integer >= 0, got {self.report_samples!r}")
         lo, hi = IMAGE_SIZE_RANGE
@@ -290,7 +293,7 @@ def _worker_setup(cfg: EvalConfig, policy=None) -> None:
     from trainers.baselines import make_policy
 
     _WORKER.update(cfg=cfg, source=TaskSource(cfg.tasks, cfg.real, cfg.num, cfg.seed, cfg.first_task), env=make_env(cfg.env),
-                   policy=policy if policy is not None else make_policy(cfg.policy, cfg.seed))
+                   policy=policy if policy is not None else make_policy(cfg.policy, cfg.seed, cfg.max_new_tokens))
 
 
 def _prepare(cfg: EvalConfig, source: TaskSource, k: int, j: int, cache: dict | None = None):

@@ -102,10 +102,12 @@ def _eval_config(cfg: GRPORunConfig):
 
 
 def _heldout_table(cfg: GRPORunConfig, ev, start: str, final: Path, curve, selection) -> dict:
-    """The final held-out table (noop, random, start, final, final blind), its plot and files."""
+    """The final held-out table (noop, random, the start and the final policy, each also blind), its plot and
+    files."""
     out = Path(cfg.output_dir) / "heldout"
     policies = [("noop", "noop", False), ("random", "random", False), ("start", f"hf:{start}", False),
-                ("final", f"hf:{final}", False), ("final, images blanked", f"hf:{final}", True)]
+                ("start, images blanked", f"hf:{start}", True), ("final", f"hf:{final}", False),
+                ("final, images blanked", f"hf:{final}", True)]
     rows = []
     for name, policy, blank in policies:
         row = heldout.score(ev, policy, out=out / name.replace(", ", "_").replace(" ", "_"), blank_images=blank)
@@ -142,7 +144,8 @@ def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> d
     if cfg.init_select is not None and model is None:
         start, selection = heldout.select_start_once(Path(cfg.model).parent, eval_cfg, cfg.init_select,
                                                      Path(cfg.output_dir) / "init_select.json")
-        print(f"== GRPO starts from {start} (validation reward nearest {cfg.init_select.target_reward})")
+        print(f"== GRPO starts from {start} (the first SFT checkpoint whose validation reward reaches "
+              f"{cfg.init_select.target_reward}, else the best)")
         model, processor = load_model(start, cfg.dtype, cfg.attn_implementation), load_processor(start)
     if model is None:
         check_start_layout(cfg.env, start, cfg.allow_layout_mismatch)

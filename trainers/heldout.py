@@ -34,7 +34,7 @@ __all__ = ["InitSelection", "ROWS", "score", "sft_checkpoints", "select_start", 
            "table_markdown", "combine_runs", "main"]
 
 #: The rows of the final table, in order (``start`` / ``final`` are the run's checkpoints).
-ROWS = ("noop", "random", "start", "final", "final, images blanked")
+ROWS = ("noop", "random", "start", "start, images blanked", "final", "final, images blanked")
 
 
 @dataclass
@@ -42,7 +42,8 @@ class InitSelection:
     """How GRPO picks its start among the SFT run's checkpoints, on validation tasks (never the test tasks)."""
 
     target_reward: float
-    """Pick the checkpoint whose validation reward is nearest this: between the blind policy's and the
+    """Pick the earliest checkpoint whose validation reward reaches this (the checkpoints are scored in step
+    order and scoring stops there); when none does, the best one. Between the blind policy's reward and the
     expert's for a start with partial skill (something left for GRPO to add); the expert's reward picks the
     best checkpoint."""
     tasks: int = 32
@@ -96,8 +97,8 @@ def sft_checkpoints(sft_dir: str | Path) -> list[Path]:
 
 
 def select_start(sft_dir: str | Path, cfg: EvalConfig, sel: InitSelection) -> tuple[Path, list[dict]]:
-    """Score every SFT checkpoint on the validation tasks; return the one nearest ``sel.target_reward`` (ties:
-    the earlier one) and every checkpoint's row."""
+    """Score the SFT checkpoints in step order on the validation tasks until one reaches ``sel.target_reward``;
+    return it (none reaches it: the best, the earliest of equals) and the rows of those scored."""
     sel.validate()
     cks = sft_checkpoints(sft_dir)
     if not cks:
@@ -109,7 +110,9 @@ def select_start(sft_dir: str | Path, cfg: EvalConfig, sel: InitSelection) -> tu
         rows.append({"checkpoint": str(ck), **row})
         print(f"== validation ({sel.tasks} tasks from {sel.first_task}): {ck.name}: reward {row['reward']:.3f}, "
               f"valid {row['valid_rate']:.2f}")
-    best = min(range(len(rows)), key=lambda i: (abs(rows[i]["reward"] - sel.target_reward), i))
+        if row["reward"] >= sel.target_reward:
+            return ck, rows
+    best = max(range(len(rows)), key=lambda i: (rows[i]["reward"], -i))
     return Path(rows[best]["checkpoint"]), rows
 
 

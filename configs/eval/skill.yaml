@@ -23,3 +23,4 @@ env:                      # the observation layout of configs/data/skill.yaml (c
 report_image_size: 224
 report_samples: 4
 workers: 1
+max_new_tokens: 32          # the per-turn cap of the hf: policies (GRPO's max_new_tokens_per_turn)

@@ -1,15 +1,16 @@
 # The skill demo (docs/training.md "A skill from pixels"), one command from a fresh clone:
 #   python -m trainers.grpo --config configs/grpo/skill.yaml
 # 1. expert data (configs/data/skill.yaml) and SFT (configs/sft/skill.yaml) when runs/skill/sft/final is missing;
-# 2. GRPO starts from the SFT checkpoint whose greedy reward on 32 validation tasks is nearest init_select's
-#    target (partial skill, so that GRPO has something to add);
+# 2. GRPO starts from the first SFT checkpoint whose greedy reward on 48 validation tasks reaches
+#    init_select's target (partial skill, so that GRPO has something to add);
 # 3. held-out test tasks (configs/eval/skill.yaml): reward curve per iteration, then the table of noop, random,
 #    the start, the final policy and the final policy with its images blanked, in runs/skill/grpo/heldout/.
 model: runs/skill/sft/final
 init_sft_config: configs/sft/skill.yaml
 init_select:
-  target_reward: 0.8      # between the blind policy (~0.56: right sign half the time) and the expert (1.125)
-  tasks: 32
+  target_reward: 0.95     # the first checkpoint past it: between the blind policy (9/16: right sign half the
+                          # time) and the expert (9/8); 48 tasks, so that a sign bias alone rarely reaches it
+  tasks: 48
   first_task: 900000
 eval_config: configs/eval/skill.yaml
 curve_every: 2
@@ -41,7 +42,7 @@ max_sampling_rounds: 3
 num_iterations: 2
 optimizer_steps_per_epoch: 1
 per_device_train_batch_size: 8
-learning_rate: 1.0e-4
+learning_rate: 3.0e-4      # 1e-4 moved held-out reward by ~0.05 in 16 iterations here
 epsilon: 0.2
 epsilon_high: 0.28
 delta: 3.0

@@ -33,13 +33,19 @@ def test_select_start_picks_the_validation_reward_nearest_the_target_on_validati
 
     monkeypatch.setattr(heldout, "score", fake_score)
     cfg = EvalConfig(tasks="configs/tasks/skill.yaml", num=48)
-    sel = heldout.InitSelection(target_reward=0.75, tasks=32, first_task=900_000)
+    sel = heldout.InitSelection(target_reward=0.5, tasks=32, first_task=900_000)
     start, rows = heldout.select_start(d, cfg, sel)
-    assert start.name == "checkpoint-100"  # |0.5 - 0.75| ties |1.0 - 0.75| exactly: the earlier one
-    assert [r["reward"] for r in rows] == [0.25, 0.5, 1.0, 1.125]
-    start, _ = heldout.select_start(d, cfg, heldout.InitSelection(target_reward=0.9))
-    assert start.name == "checkpoint-150"
+    assert start.name == "checkpoint-100" and [r["reward"] for r in rows] == [0.25, 0.5]  # stops at the first
+    start, rows = heldout.select_start(d, cfg, heldout.InitSelection(target_reward=0.9))
+    assert start.name == "checkpoint-150" and len(rows) == 3
+    rewards["final"] = 0.75  # nobody reaches 2.0: the best, checkpoint-150
+    start, rows = heldout.select_start(d, cfg, heldout.InitSelection(target_reward=2.0))
+    assert start.name == "checkpoint-150" and len(rows) == 4
+    rewards["checkpoint-50"] = 1.0  # equals: the earliest
+    start, _ = heldout.select_start(d, cfg, heldout.InitSelection(target_reward=2.0))
+    assert start.name == "checkpoint-50"
     assert {(n, f) for n, f, _ in calls} == {(32, 900_000)}  # validation tasks only, never the test tasks
+    rewards.update({"checkpoint-50": 0.25, "final": 1.125})
     start, _ = heldout.select_start(d, cfg, heldout.InitSelection(target_reward=1.125))
     assert start.name == "final"
     with pytest.raises(ConfigError, match="no checkpoint"):
@@ -55,8 +61,8 @@ def _run(tmp_path, name, rewards):
 
 
 def test_combine_runs_gives_mean_and_sample_sd_per_row_and_the_gains(tmp_path):
-    runs = [_run(tmp_path, "a", [0.0, 0.1, 0.6, 1.0, 0.5]), _run(tmp_path, "b", [0.0, 0.2, 0.7, 0.9, 0.6]),
-            _run(tmp_path, "c", [0.0, 0.0, 0.5, 1.1, 0.55])]
+    runs = [_run(tmp_path, "a", [0.0, 0.1, 0.6, 0.55, 1.0, 0.5]), _run(tmp_path, "b", [0.0, 0.2, 0.7, 0.5, 0.9, 0.6]),
+            _run(tmp_path, "c", [0.0, 0.0, 0.5, 0.6, 1.1, 0.55])]
     text, stats = heldout.combine_runs(runs)
     final = np.array([1.0, 0.9, 1.1])
     assert stats["final"]["mean"] == pytest.approx(final.mean(), abs=1e-12)
