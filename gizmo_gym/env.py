@@ -196,6 +196,8 @@ class GizmoPlacementEnv(gym.Env):
         self.task = None
         self._gen_index, self._gen_block = 0, 0
         self._renderer = None
+        self._renderer_task_id: str | None = None  # the task the renderer draws (its own or a shared one)
+        self._owns_renderer = True  # False: another env's (share_renderer), never released here
         self._box2d: list[int] | None = None  # the target's 2D box in the first input image as shown
         self._scorer: TaskScorer | None = None
         self._ep: _Episode | None = None
@@ -316,11 +318,12 @@ class GizmoPlacementEnv(gym.Env):
         return seed
 
     def _set_task(self, task) -> None:
-        same_task = self.task is not None and self._renderer is not None and self.task.task_id == task.task_id
+        same_task = self._renderer is not None and self._renderer_task_id == task.task_id
         same_target = same_task and self._scorer is not None and self._scorer.task.target is task.target
         self.task = task
         if not same_task and self._renderer is not None:
-            self._renderer.release()
+            if self._owns_renderer:
+                self._renderer.release()
             self._renderer = None  # built by _observe
         if not same_target:
             self._scorer = TaskScorer(task, self.asset_points)
@@ -346,7 +349,30 @@ class GizmoPlacementEnv(gym.Env):
                 frames, image_size=self.image_size, draw_asset=self.overlay_asset, draw_gizmo=self.overlay_gizmo,
                 draw_captions=self.captions, point_radius=self.point_radius,
             )
+            self._renderer_task_id, self._owns_renderer = task.task_id, True
         return self._renderer
+
+    def share_renderer(self, other: "GizmoPlacementEnv") -> None:
+        """Draw with ``other``'s renderer (built if needed) while this env is on ``other``'s task.
+
+        Call it before ``reset(options={"task": other.task})``: that reset then keeps the renderer, as a reset on
+        the same task does, instead of building one (cloud sort, uploads, cached layers and G-buffers). A
+        renderer's images depend only on the pose and mode, so the observations do not change. The K envs of a
+        GRPO group hold one renderer this way (``trainers.rollouts``). Only ``other`` releases it (``close`` or
+        its next task); this env drops it on its next task. Both envs must render from one thread.
+
+        Raises:
+            ConfigError: the two envs draw with different render options.
+        """
+        keys = ("image_size", "num_views", "aux_views", "overlay_asset", "overlay_gizmo", "captions", "cloud",
+                "cloud_color", "point_radius")
+        if any(getattr(self, k) != getattr(other, k) for k in keys):
+            raise ConfigError("share_renderer: the envs draw with different render options ("
+                              + ", ".join(k for k in keys if getattr(self, k) != getattr(other, k)) + ")")
+        renderer = other._ensure_renderer()
+        if self._renderer is not None and self._renderer is not renderer and self._owns_renderer:
+            self._renderer.release()
+        self._renderer, self._renderer_task_id, self._owns_renderer = renderer, other.task.task_id, other is self
 
     def __getstate__(self) -> dict:
         """Pickling and ``copy.deepcopy`` drop the renderer (GL state cannot be copied); the copy builds its
@@ -508,7 +534,8 @@ class GizmoPlacementEnv(gym.Env):
         """Release the renderer's GL resources (the process's EGL context stays for other envs). The env
         can be reset again afterwards; closing twice is harmless."""
         if self._renderer is not None:
-            self._renderer.release()
+            if self._owns_renderer:
+                self._renderer.release()
             self._renderer = None
         super().close()
 

@@ -93,6 +93,10 @@ class GRPORunConfig:
     that would exceed it did not complete."""
     max_sampling_rounds: int = 8
     """Dynamic sampling gives up refilling after this many rounds per iteration."""
+    rollout_workers: int = 0
+    """Env worker processes per training process (0: the envs run in the training process). With N, each group
+    runs in one of N spawned workers (one GL context each), which step its envs and encode its observations
+    while this process generates; results are the same for any N (:mod:`trainers.rollouts`)."""
     num_iterations: int = 2
     """Epochs over each collected batch (paper: 2)."""
     optimizer_steps_per_epoch: int = 1
@@ -188,6 +192,7 @@ class GRPORunConfig:
             raise ConfigError("num_generations must be >= 2 (a group needs a ranking)")
         for name in ("prompts_per_iteration", "per_device_train_batch_size", "optimizer_steps_per_epoch"):
             check_int(name, getattr(self, name), 1)
+        check_int("rollout_workers", self.rollout_workers, 0)
         self.rank_batch(1)  # more processes only add conditions (checked again by grpo_args)
 
     def rank_batch(self, world_size: int) -> "RankBatch":
@@ -325,7 +330,7 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
             env_factory, self.processing_class, self._generate_turn, group_size=self.num_generations,
             max_new_tokens_per_turn=run.max_new_tokens_per_turn, max_completion_length=run.max_completion_length,
             system_prompt=run.system_prompt, seed=run.seed, rank=acc.process_index, world_size=acc.num_processes,
-            any_rank=self._any_rank if acc.num_processes > 1 else None)
+            any_rank=self._any_rank if acc.num_processes > 1 else None, workers=run.rollout_workers)
         self._tis_local = run.tis and not self.use_vllm
         self._gen_image_cache: dict = {}  # pixel rows per image object, shared by generation and the forward
         self.iteration_log: list[dict] = []
@@ -480,7 +485,8 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
                  "valid": [bool(r.valid) for r in flat], "stopped": [bool(r.stopped) for r in flat],
                  "action_tokens": loss_mask.sum(dim=1).tolist(), "images": list(batch["num_images"]),
                  "groups_sampled": sampled.sampled, "rejected": dict(sampled.rejected), "rounds": sampled.rounds,
-                 "unfilled_groups": sampled.unfilled, "rollout_s": t_rollout, "old_logps_s": t_old}
+                 "unfilled_groups": sampled.unfilled, "rollout_s": t_rollout, "old_logps_s": t_old,
+                 "generate_s": sampled.generate_s, "env_s": sampled.env_s}
         if self._tis_local:
             old, sampler = batch["old_per_token_logps"], batch["sampling_per_token_logps"]
             w = tis_weights(old, sampler, loss_mask.to(old.dtype), self.run.tis_clip)
@@ -506,6 +512,8 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
             "unfilled_groups": total("unfilled_groups"), "rounds": max(part["rounds"] for part in ranks),
             "turns_mean": sum(every("turns")) / n, "valid_rate": sum(every("valid")) / n,
             "rollout_s": max(part["rollout_s"] for part in ranks),
+            "generate_s": max(part["generate_s"] for part in ranks),
+            "env_s": max(part["env_s"] for part in ranks),
             "old_logps_s": max(part["old_logps_s"] for part in ranks),
             "ranks": [{"rank": part["rank"], "seeds": part["seeds"], "rollouts": len(part["rewards"]),
                        "groups_sampled": part["groups_sampled"], "rounds": part["rounds"],
@@ -527,6 +535,8 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
         m["rollout/action_tokens"].append(sum(every("action_tokens")) / n)
         m["rollout/images_per_rollout"].append(sum(every("images")) / n)
         m["time/rollout_s"].append(row["rollout_s"])
+        m["time/generate_s"].append(row["generate_s"])
+        m["time/env_s"].append(row["env_s"])
         m["time/old_logps_s"].append(row["old_logps_s"])
         if self._tis_local:
             tokens, w_sum, truncated, diff = (sum(part["tis"][i] for part in ranks) for i in range(4))

@@ -15,6 +15,15 @@ all turns of all rollouts in lock-step batches:
 4. a rollout *completes* when its episode ends; it does not complete when its conversation would outgrow
    ``max_completion_length`` first.
 
+Where the envs run: with ``workers=0`` in this process; with ``workers=N`` in N spawned worker processes (one GL
+context each), group ``g`` in worker ``g % N`` for all its turns. Either way one :class:`EnvHost` per process
+holds the envs, resets them, steps them and turns each observation into the tokens and images the rollout
+appends (chat template and :func:`~trainers.generation.encode_text`), so the workers also take that CPU work off
+the training process. Generation stays in this process. A worker's results are appended as soon as that worker
+answers, while the others still step. The K envs of a group hold one renderer
+(``GizmoPlacementEnv.share_renderer``): the task's static render data are built once per group, not K times.
+Results do not depend on ``workers``: an episode is a function of its seed, its task and the texts sent to it.
+
 :meth:`RolloutCollector.sample_groups` is DAPO's dynamic sampling on top: groups that
 :func:`trainers.recipe.filter_groups` rejects (incomplete, or all K rewards on one level) are replaced by
 groups of fresh task seeds for up to ``max_rounds`` rounds; groups still missing are filled with rejected ones.
@@ -50,17 +59,25 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import functools
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 
+from gizmo_gym.config import check_int
 from gizmo_gym.conversation import build_conversation, observation_images, user_content
 from gizmo_gym.sharding import SEED_STRIDE
+from gizmo_gym.workers import WorkerDied
 from trainers.chat import END_OF_TURN
 from trainers.generation import Generation, encode_text
 from trainers.recipe import filter_groups
 
-__all__ = ["DATASET_SEED_STRIDE", "HELD_OUT_SEED_BASE", "Rollout", "RolloutCollector", "SampledGroups",
-           "dataset_task_seeds", "held_out_seeds", "refill_seed"]
+__all__ = ["DATASET_SEED_STRIDE", "HELD_OUT_SEED_BASE", "EnvHost", "EnvOutcome", "Rollout", "RolloutCollector",
+           "SampledGroups", "dataset_task_seeds", "held_out_seeds", "refill_seed"]
 
 DATASET_SEED_STRIDE = 7919
 """Prime stride between the dataset task-seed streams of run seeds (see the module docstring)."""
@@ -93,7 +110,7 @@ class Rollout:
     """One multi-turn episode as the token sequence that is trained on."""
 
     env: object
-    """The env it runs in (from the collector's pool)."""
+    """The env it runs in (from the collector's pool); ``None`` when it runs in a worker process."""
     ids: list
     """Prompt tokens, then every sampled and env token in order."""
     prompt_len: int
@@ -134,6 +151,129 @@ class SampledGroups:
     """``{"incomplete": a, "same_level": b}``: rejections over all rounds."""
     all_rewards: list[float]
     """Final rewards of every rollout sampled in any round (kept or rejected)."""
+    generate_s: float = 0.0
+    """Seconds in ``generate_turn`` over all rounds."""
+    env_s: float = 0.0
+    """Seconds this process spent on the envs over all rounds: resets, steps and observation encoding, in
+    this process or waiting for the workers."""
+
+
+@dataclass
+class EnvOutcome:
+    """What one env step gives the rollout (:meth:`EnvHost.step`)."""
+
+    done: bool
+    """The episode ended (terminated or truncated)."""
+    reward: float
+    """The env's reward of the step (the final reward when ``done``)."""
+    valid: bool
+    """The action was valid."""
+    stopped: bool
+    """The episode ended with a valid ``stop``."""
+    ids: list | None = None
+    """Unless ``done``: the next observation's tokens (closing the turn with ``END_OF_TURN`` if the cap cut it,
+    the user message, the assistant generation prompt)."""
+    images: list | None = None
+    """Unless ``done``: its images (PIL), in placeholder order."""
+
+
+def first_prompt(env, obs, processor, system_prompt: str | None) -> tuple[list[int], list]:
+    """``(ids, images)`` of a rollout's first prompt: the conversation of the first observation (``system_prompt``,
+    or the env's own conversation when ``None``) through the chat template, ending with the generation prompt."""
+    conv = (env.unwrapped.conversation([obs], []) if system_prompt is None
+            else build_conversation([obs], [], system_prompt=system_prompt))
+    text = processor.apply_chat_template(conv["messages"], tokenize=False, add_generation_prompt=True)
+    return list(encode_text(processor, text, conv["images"])), list(conv["images"])
+
+
+class EnvHost:
+    """The envs of one process (the training process or a worker): rollout slot ``i`` of every call is env ``i``.
+
+    Args:
+        env_factory: zero-argument callable returning a ``GizmoPlacement-v0`` env.
+        processor: the policy's processor (the observations' tokens are made here).
+        group_size: K; slots ``[g * K, (g + 1) * K)`` are group ``g``.
+        system_prompt: as :class:`RolloutCollector`'s.
+    """
+
+    def __init__(self, env_factory: Callable, processor, group_size: int, system_prompt: str | None = None):
+        self.env_factory, self.processor = env_factory, processor
+        self.group_size, self.system_prompt = group_size, system_prompt
+        self.envs: list = []
+        self.busy_s = 0.0
+        """Seconds spent in :meth:`start` and :meth:`step` so far."""
+
+    def pool(self, n: int) -> list:
+        """The first ``n`` envs (made on first use)."""
+        while len(self.envs) < n:
+            self.envs.append(self.env_factory())
+        return self.envs[:n]
+
+    def start(self, seeds: list[int]) -> list[tuple[list[int], list]]:
+        """Reset K envs per task seed and return each rollout's first prompt (:func:`first_prompt`).
+
+        The first env of a group resets from the seed; the other K - 1 take its task and initial pose
+        (``options={"task": ...}``) and draw with its renderer (``share_renderer``, where the env has it)."""
+        t0, K, out = time.perf_counter(), self.group_size, []
+        for i, env in enumerate(self.pool(len(seeds) * K)):
+            if i % K == 0:  # the group's task and initial pose come from its seed ...
+                lead = env.unwrapped
+                obs, _ = env.reset(seed=int(seeds[i // K]))
+            else:  # ... and are shared by its K rollouts (no regeneration), with one renderer
+                share = getattr(env.unwrapped, "share_renderer", None)
+                if share is not None:
+                    share(lead)
+                obs, _ = env.reset(seed=int(seeds[i // K]), options={"task": lead.task})
+            out.append(first_prompt(env, obs, self.processor, self.system_prompt))
+        self.busy_s += time.perf_counter() - t0
+        return out
+
+    def step(self, moves: list[tuple[int, str, bool]]) -> list[EnvOutcome]:
+        """Send each ``(slot, text, finished)`` move's text to env ``slot`` verbatim; ``finished``: the model ended
+        the turn itself (else the observation's tokens start with ``END_OF_TURN``)."""
+        from PIL import Image
+
+        t0, out = time.perf_counter(), []
+        for slot, text, finished in moves:
+            obs, reward, terminated, truncated, info = self.envs[slot].step(text)
+            valid = bool(info["action"]["valid"])
+            if terminated or truncated:
+                out.append(EnvOutcome(True, float(reward), valid, valid and info["action"]["name"] == "stop"))
+                continue
+            imgs = [Image.fromarray(im) for im in observation_images(obs)]
+            msg = {"role": "user", "content": user_content(str(obs["prompt"]), len(imgs))}
+            suffix = ("" if finished else END_OF_TURN) + "\n" + \
+                self.processor.apply_chat_template([msg], tokenize=False, add_generation_prompt=True)
+            out.append(EnvOutcome(False, float(reward), valid, False, list(encode_text(self.processor, suffix, imgs)),
+                                  imgs))
+        self.busy_s += time.perf_counter() - t0
+        return out
+
+    def stats(self) -> dict:
+        """``pid``, ``envs`` (made so far), ``busy_s``, and this process's resident memory ``rss_mb`` and its peak
+        ``peak_rss_mb`` (Linux ``/proc/self/status``; ``None`` elsewhere)."""
+        mem = {}
+        try:
+            with open("/proc/self/status") as f:
+                mem = {k: int(v.split()[0]) / 1024 for k, v in (line.split(":", 1) for line in f)
+                       if k in ("VmRSS", "VmHWM")}
+        except OSError:
+            pass
+        return {"pid": os.getpid(), "envs": len(self.envs), "busy_s": self.busy_s, "rss_mb": mem.get("VmRSS"),
+                "peak_rss_mb": mem.get("VmHWM")}
+
+
+_WORKER_HOST: list[EnvHost] = []  # in a worker process: its one host
+
+
+def _worker_init(make_host) -> int:
+    """First job of a worker: build its host (``make_host()``); returns the worker's pid."""
+    _WORKER_HOST[:] = [make_host()]
+    return os.getpid()
+
+
+def _worker_call(method: str, *args):
+    return getattr(_WORKER_HOST[0], method)(*args)
 
 
 class RolloutCollector:
@@ -152,12 +292,15 @@ class RolloutCollector:
         rank: this process's index, ``world_size``: the number of processes (their share of the refill stream).
         any_rank: ``flag -> bool``, whether the flag is true on any process: a collective each process calls at
             the same points, which keeps the rounds and turns of all processes in lock-step (``None``: one process).
+        workers: env worker processes (0: the envs run in this process). With workers, ``env_factory`` and
+            ``processor`` are sent to each worker by cloudpickle; the workers start on first use and stop at
+            :meth:`close` (or with this process).
     """
 
     def __init__(self, env_factory: Callable, processor, generate_turn: Callable[[list[Rollout]], list[Generation]],
                  *, group_size: int, max_new_tokens_per_turn: int, max_completion_length: int,
                  system_prompt: str | None = None, seed: int = 0, rank: int = 0, world_size: int = 1,
-                 any_rank: Callable[[bool], bool] | None = None):
+                 any_rank: Callable[[bool], bool] | None = None, workers: int = 0):
         self.env_factory, self.processor, self.generate_turn = env_factory, processor, generate_turn
         self.group_size = group_size
         self.max_new_tokens_per_turn = max_new_tokens_per_turn
@@ -167,13 +310,16 @@ class RolloutCollector:
         self.any_rank = any_rank
         self.refills = 0
         """Refill seeds this process drew so far (the next is ``refill_seed(seed, refills + 1, rank, world_size)``)."""
-        self._envs: list = []
+        self.workers = check_int("workers", workers, 0)
+        self.timings = {"generate_s": 0.0, "env_s": 0.0}
+        """Seconds in ``generate_turn`` and on the envs (this process's wall time) since construction."""
+        self._host = EnvHost(env_factory, processor, group_size, system_prompt)  # workers=0: the envs live here
+        self._pools: list[ProcessPoolExecutor] = []
 
     def envs(self, n: int) -> list:
-        """The first ``n`` envs of the pool (made on first use)."""
-        while len(self._envs) < n:
-            self._envs.append(self.env_factory())
-        return self._envs[:n]
+        """The first ``n`` envs of this process's pool (made on first use; ``workers=0``: env ``i`` serves rollout
+        slot ``i`` of every batch)."""
+        return self._host.pool(n)
 
     def next_refill_seed(self) -> int:
         """Draw the next seed of the refill stream."""
@@ -184,58 +330,108 @@ class RolloutCollector:
         """Whether ``flag`` holds on any process (on this one alone without ``any_rank``)."""
         return flag if self.any_rank is None else self.any_rank(flag)
 
+    # --------------------------------------------------------------------------------------------- workers
+    def _start_workers(self) -> None:
+        from gymnasium.vector.utils import CloudpickleWrapper
+
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the spawned workers (PERFORMANCE_NOTES)
+        make_host = CloudpickleWrapper(functools.partial(EnvHost, self.env_factory, self.processor, self.group_size,
+                                                         self.system_prompt))
+        ctx = mp.get_context("spawn")  # a fresh interpreter each: its own GL context, no inherited GL or BLAS state
+        # one single-process pool per worker, so that a group's every call reaches the worker holding its envs
+        self._pools = [ProcessPoolExecutor(max_workers=1, mp_context=ctx) for _ in range(self.workers)]
+        for _ in self._finished({pool.submit(_worker_init, make_host): w for w, pool in enumerate(self._pools)}):
+            pass
+
+    def _finished(self, futures: dict) -> Iterator[tuple[int, object]]:
+        """``(worker, result)`` of each ``{future: worker}`` as it finishes; a worker's exception is raised here."""
+        try:
+            for f in as_completed(futures):
+                yield futures[f], f.result()
+        except BrokenProcessPool as e:
+            self.close()
+            raise WorkerDied("a rollout worker process ended abruptly (killed, out of memory, or crashed in native "
+                             "code); run with rollout_workers=0 to see the error in this process") from e
+
+    def _calls(self, calls: dict) -> Iterator[tuple[int, object]]:
+        """Run ``{host: (method, *args)}`` on the hosts and yield ``(host, result)`` as each finishes: host 0 is
+        this process's with ``workers=0``, else host ``w`` is worker ``w`` (started on first use)."""
+        if not calls:
+            return
+        if not self.workers:
+            for h, (method, *args) in calls.items():
+                yield h, getattr(self._host, method)(*args)
+            return
+        if not self._pools:
+            self._start_workers()
+        yield from self._finished({self._pools[h].submit(_worker_call, *call): h for h, call in calls.items()})
+
+    def worker_stats(self) -> list[dict]:
+        """:meth:`EnvHost.stats` of each worker (of this process with ``workers=0``)."""
+        hosts = range(self.workers) if self.workers else [0]
+        return [s for _, s in sorted(self._calls({h: ("stats",) for h in hosts}), key=lambda x: x[0])]
+
+    def close(self) -> None:
+        """Stop the workers (with their envs); the next rollout starts new ones. This process's envs stay."""
+        pools, self._pools = self._pools, []
+        for pool in pools:
+            pool.shutdown(wait=True, cancel_futures=True)
+
     # --------------------------------------------------------------------------------------------- episodes
     def rollout_groups(self, seeds: list[int]) -> list[Rollout]:
         """K rollouts of each task seed (group ``g`` is ``[g * K, (g + 1) * K)``), all turns batched; with
         ``any_rank``, turns go on (with no rollouts here) while any process has an active rollout."""
-        K = self.group_size
-        rollouts, task = [], None
-        for i, env in enumerate(self.envs(len(seeds) * K)):
-            if i % K == 0:  # the group's task and initial pose come from its seed ...
-                obs, _ = env.reset(seed=int(seeds[i // K]))
-                task = env.unwrapped.task
-            else:  # ... and are shared by its K rollouts (no regeneration)
-                obs, _ = env.reset(seed=int(seeds[i // K]), options={"task": task})
-            rollouts.append(self._start(env, obs))
-        while self._any(bool(active := [r for r in rollouts if not r.done])):
-            for r, gen in zip(active, self.generate_turn(active)):
-                self._step(r, gen)
+        K, H = self.group_size, max(1, self.workers)
+        # group g runs on host g % H as that host's group g // H: rollout i is slot place[i][1] of host place[i][0]
+        place = [(g % H, (g // H) * K + k) for g in range(len(seeds)) for k in range(K)]
+        on = {h: [i for i in range(len(place)) if place[i][0] == h] for h in range(H)}
+        rollouts: list = [None] * len(place)
+        t0 = time.perf_counter()
+        for h, prompts in self._calls({h: ("start", [seeds[i // K] for i in mine[::K]]) for h, mine in on.items()
+                                       if mine}):
+            for i, (ids, images) in zip(on[h], prompts):
+                env = None if self.workers else self._host.envs[place[i][1]]
+                rollouts[i] = Rollout(env=env, ids=ids, prompt_len=len(ids), images=images)
+        self.timings["env_s"] += time.perf_counter() - t0
+        while self._any(bool(active := [i for i, r in enumerate(rollouts) if not r.done])):
+            t0 = time.perf_counter()
+            gens = self.generate_turn([rollouts[i] for i in active])
+            t1 = time.perf_counter()
+            self.timings["generate_s"] += t1 - t0
+            moves: dict = {}
+            for i, gen in zip(active, gens):
+                r = rollouts[i]
+                r.ids += list(gen.token_ids)
+                r.mask += [1] * len(gen.token_ids)
+                r.logps += list(gen.logprobs)
+                r.turns += 1
+                moves.setdefault(place[i][0], []).append((i, gen.text, gen.finished))
+            for h, outcomes in self._calls({h: ("step", [(place[i][1], text, fin) for i, text, fin in m])
+                                            for h, m in moves.items()}):
+                for (i, _, _), out in zip(moves[h], outcomes):
+                    self._append(rollouts[i], out)
+            self.timings["env_s"] += time.perf_counter() - t1
         return rollouts
 
     def _start(self, env, obs) -> Rollout:
-        conv = (env.unwrapped.conversation([obs], []) if self.system_prompt is None
-                else build_conversation([obs], [], system_prompt=self.system_prompt))
-        text = self.processor.apply_chat_template(conv["messages"], tokenize=False, add_generation_prompt=True)
-        ids = list(encode_text(self.processor, text, conv["images"]))
-        return Rollout(env=env, ids=ids, prompt_len=len(ids), images=list(conv["images"]))
+        """The rollout of ``env``'s first observation ``obs`` (:func:`first_prompt`)."""
+        ids, images = first_prompt(env, obs, self.processor, self.system_prompt)
+        return Rollout(env=env, ids=ids, prompt_len=len(ids), images=images)
 
-    def _step(self, r: Rollout, gen: Generation) -> None:
-        """Append one sampled turn, send its text to the env, and append the env's answer (or finish)."""
-        from PIL import Image
-
-        r.ids += list(gen.token_ids)
-        r.mask += [1] * len(gen.token_ids)
-        r.logps += list(gen.logprobs)
-        r.turns += 1
-        obs, reward, terminated, truncated, info = r.env.step(gen.text)
-        r.valid = r.valid and bool(info["action"]["valid"])
-        if terminated or truncated:
-            r.done, r.completed, r.reward = True, True, float(reward)
-            r.stopped = info["action"]["name"] == "stop" and bool(info["action"]["valid"])
+    def _append(self, r: Rollout, out: EnvOutcome) -> None:
+        """Append the env's answer to a sampled turn (or finish the rollout)."""
+        r.valid = r.valid and out.valid
+        if out.done:
+            r.done, r.completed, r.reward, r.stopped = True, True, out.reward, out.stopped
             return
-        imgs = [Image.fromarray(im) for im in observation_images(obs)]
-        msg = {"role": "user", "content": user_content(str(obs["prompt"]), len(imgs))}
-        suffix = ("" if gen.finished else END_OF_TURN) + "\n" + \
-            self.processor.apply_chat_template([msg], tokenize=False, add_generation_prompt=True)
-        suffix_ids = encode_text(self.processor, suffix, imgs)
-        used = len(r.ids) - r.prompt_len + len(suffix_ids) + self.max_new_tokens_per_turn
+        used = len(r.ids) - r.prompt_len + len(out.ids) + self.max_new_tokens_per_turn
         if used > self.max_completion_length:
             r.done, r.completed = True, False  # the conversation outgrew its budget mid-episode
             return
-        r.ids += suffix_ids
-        r.mask += [0] * len(suffix_ids)
-        r.logps += [0.0] * len(suffix_ids)
-        r.images += imgs
+        r.ids += out.ids
+        r.mask += [0] * len(out.ids)
+        r.logps += [0.0] * len(out.ids)
+        r.images += out.images
 
     # --------------------------------------------------------------------------------------------- batch
     def sample_groups(self, seeds: list[int], max_rounds: int) -> SampledGroups:
@@ -247,6 +443,7 @@ class RolloutCollector:
         is full takes part in the other processes' later rounds with no groups (``rounds`` counts its own).
         """
         K, n_groups = self.group_size, len(seeds)
+        before = dict(self.timings)
         kept, rejected = [], []
         counts = {"incomplete": 0, "same_level": 0}
         sampled = rounds = run = 0
@@ -264,4 +461,6 @@ class RolloutCollector:
         unfilled = max(0, n_groups - len(kept))
         return SampledGroups(groups=kept[:n_groups] + rejected[:unfilled], unfilled=unfilled, sampled=sampled,
                              rounds=rounds, rejected=counts,
-                             all_rewards=[r.reward for g in kept + rejected for r in g])
+                             all_rewards=[r.reward for g in kept + rejected for r in g],
+                             generate_s=self.timings["generate_s"] - before["generate_s"],
+                             env_s=self.timings["env_s"] - before["env_s"])
