@@ -178,11 +178,13 @@ def test_a_shared_renderer_draws_the_same_observations_and_stays_with_its_owner(
     for shared, own in observations:
         assert shared["prompt"] == own["prompt"] and shared["images"].tobytes() == own["images"].tobytes()
     assert len({o[0]["images"].tobytes() for o in observations}) == len(observations)  # every step drew anew
+    # the sharer never releases the owner's renderer: not on its next task (it builds its own), not on close
     gl = owner._renderer._gl
-    sharer.close()  # the sharer never releases the owner's renderer
-    assert owner._renderer._gl is gl and gl is not None
     other = next(i for i in range(owner.num_tasks) if owner.task_source[i].task_id != task.task_id)
-    sharer.reset(seed=2, options={"task": other})  # another task: the sharer builds its own
-    assert sharer._renderer is not owner._renderer and owner._renderer._gl is gl
+    sharer.reset(seed=2, options={"task": other})
+    assert sharer._renderer is not owner._renderer and owner._renderer._gl is gl and gl is not None
+    sharer.share_renderer(owner)
+    sharer.close()
+    assert owner._renderer._gl is gl
     with pytest.raises(ConfigError, match=r"share_renderer: .*\(image_size\)"):
         make_env(env_cfg.replace(image_size=64, max_turns=8)).unwrapped.share_renderer(owner)
