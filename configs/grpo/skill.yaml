@@ -42,7 +42,7 @@ max_sampling_rounds: 3
 num_iterations: 2
 optimizer_steps_per_epoch: 1
 per_device_train_batch_size: 8
-learning_rate: 3.0e-4      # 1e-4 moved held-out reward by ~0.05 in 16 iterations here
+learning_rate: 1.0e-4      # 3e-4 lowered a skilled start from 1.125 to 0.82 within 16 iterations here
 epsilon: 0.2
 epsilon_high: 0.28
 delta: 3.0
