@@ -250,8 +250,8 @@ class EnvHost:
         return out
 
     def stats(self) -> dict:
-        """``pid``, ``envs`` (made so far), ``busy_s``, and this process's resident memory ``rss_mb`` and its peak
-        ``peak_rss_mb`` (Linux ``/proc/self/status``; ``None`` elsewhere)."""
+        """``pid``, ``envs`` (made so far), ``busy_s``, this process's CPU seconds ``cpu_s``, and its resident memory
+        ``rss_mb`` and peak ``peak_rss_mb`` (Linux ``/proc/self/status``; ``None`` elsewhere)."""
         mem = {}
         try:
             with open("/proc/self/status") as f:
@@ -259,7 +259,9 @@ class EnvHost:
                        if k in ("VmRSS", "VmHWM")}
         except OSError:
             pass
-        return {"pid": os.getpid(), "envs": len(self.envs), "busy_s": self.busy_s, "rss_mb": mem.get("VmRSS"),
+        cpu = os.times()
+        return {"pid": os.getpid(), "envs": len(self.envs), "busy_s": self.busy_s, "cpu_s": cpu.user + cpu.system,
+                "rss_mb": mem.get("VmRSS"),
                 "peak_rss_mb": mem.get("VmHWM")}
 
 
