@@ -3,8 +3,8 @@ in-process rollouts, a group's K envs draw with one renderer (also inside a work
 training process, and the trainer wires the option and logs env and generation time.
 
 The real env runs with a scripted policy (fixed action texts per rollout, tokenised by the tiny model's
-tokenizer), so the episodes are mixed: a stop at once, an edit then stop, an invalid text, edits until
-truncation, a ``switch_obs`` (six asset views) then stop.
+tokenizer), so the episodes are mixed: a stop at once, an edit then stop, an invalid text, edits until the
+token budget cuts the rollout, a ``switch_obs`` (six asset views) then stop.
 """
 
 import dataclasses
