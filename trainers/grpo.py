@@ -168,6 +168,7 @@ def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> d
     held_before = _mean(trainer.sample_rewards(held_out)) if held_out else None
     trainer.train(resume_from_checkpoint=resume)
     held_after = _mean(trainer.sample_rewards(held_out)) if held_out else None
+    trainer.collector.close()  # the rollout worker processes (rollout_workers > 0)
     final = save_final(trainer, cfg.output_dir)
 
     wall = time.perf_counter() - t0
