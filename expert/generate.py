@@ -1,7 +1,7 @@
 """Write SFT conversations by rolling the (optionally error-injecting) expert out in ``GizmoPlacement-v0``.
 
     python -m expert.generate --config configs/data/tiny.yaml --num 64 --out data/tiny [--workers 2]
-                              [--shard I/N] [--overwrite] [--preview]
+                              [--shard I/N] [--ray ADDRESS|auto|local] [--overwrite] [--preview]
 
 Output: ``OUT/data/shard-NNNNN.parquet`` (a Hugging Face ``datasets`` Parquet set in TRL's
 vision-conversation format: ``messages`` with ``{"type": "image"}`` parts and a per-assistant-turn
@@ -163,7 +163,7 @@ def _record(out: Path, fp: dict, update) -> dict:
 
 
 def generate(cfg: DataConfig, out: str | os.PathLike, *, shard_spec: tuple[int, int] = (0, 1), progress: bool = True,
-             overwrite: bool = False) -> dict:
+             overwrite: bool = False, ray: str | None = None) -> dict:
     """Generate (or resume) the conversation set under ``out``; returns the manifest.
 
     Resuming keeps the shards of ``out`` that are recorded in its manifest and pass their check
@@ -177,6 +177,9 @@ def generate(cfg: DataConfig, out: str | os.PathLike, *, shard_spec: tuple[int, 
             ``s % N == I``.
         progress: show a progress bar.
         overwrite: delete the set ``out`` holds (unless another generator is writing it) and start over.
+        ray: a Ray address (``local``, ``auto``, ``HOST:PORT``): each shard is a Ray task
+            (``gizmo_gym.workers.run_in_ray``; ``cfg.workers`` is not used), writing the same files. ``out`` must
+            be the same directory on every Ray node.
 
     Returns:
         ``OUT/manifest.json``: ``fingerprint``, ``shards`` (one record per finished shard: conversation range,
@@ -216,7 +219,15 @@ def generate(cfg: DataConfig, out: str | os.PathLike, *, shard_spec: tuple[int, 
             for k, v in t.items():
                 timings[k] = timings.get(k, 0.0) + v
 
-        if cfg.workers > 1 and len(jobs) > 1:
+        if ray is not None:
+            import expert.generate as mod  # the importable module's function, not __main__'s
+            from gizmo_gym.workers import run_in_ray
+
+            jobs = [(c, s, os.path.abspath(o), os.path.abspath(t)) for c, s, o, t in jobs]  # a Ray worker's cwd may differ
+            for result in run_in_ray(mod._work_shard, jobs, ray, ordered=False,
+                                     label=lambda job: f"shard {job[1]} ({shard_path(out, job[1])})"):
+                finished(result)
+        elif cfg.workers > 1 and len(jobs) > 1:
             from gizmo_gym.workers import run_in_processes
 
             for result in run_in_processes(_work_shard, jobs, cfg.workers, ordered=False):
@@ -270,6 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num", type=_count(0), help="number of conversations (overrides the config)")
     ap.add_argument("--workers", type=_count(1), help="worker processes (overrides the config)")
     ap.add_argument("--shard", type=shard_arg, default=Shard(0, 1), help="I/N: write only shards with index %% N == I")
+    ap.add_argument("--ray", metavar="ADDRESS", help="run the shards as Ray tasks on this cluster (auto, HOST:PORT, or "
+                    "local: start a local instance); same files as a local run")
     ap.add_argument("--overwrite", action="store_true", help="delete the set under --out and start over")
     ap.add_argument("--preview", action="store_true", help="also write OUT/preview.html")
     ap.add_argument("--no-progress", action="store_true")
@@ -280,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg.num = a.num
         if a.workers is not None:
             cfg.workers = a.workers
-        man = generate(cfg, a.out, shard_spec=a.shard, progress=not a.no_progress, overwrite=a.overwrite)
+        man = generate(cfg, a.out, shard_spec=a.shard, progress=not a.no_progress, overwrite=a.overwrite, ray=a.ray)
         print(json.dumps({k: man[k] for k in ("conversations_now", "wall_s", "conversations_per_minute", "worker_seconds")}, indent=2))
         if a.preview:
             print("preview:", write_preview(load_conversations(a.out), Path(a.out) / "preview.html"))

@@ -1,7 +1,7 @@
 """``python -m trainers.evaluate``: score a policy on GizmoAct tasks with the paper's pose metrics (Sec. 3.2).
 
     python -m trainers.evaluate --policy NAME [--num N] [--tasks DIR|CONFIG | --real ycbv|DIR]
-                                [--initializer I[,I...]] [--hard] [--workers K] [--shard I/N]
+                                [--initializer I[,I...]] [--hard] [--workers K | --ray ADDRESS] [--shard I/N]
                                 [--image-size S] [--num-views V] [--config configs/eval/X.yaml]
                                 [--overwrite] --out DIR
     python -m trainers.evaluate --policy openai:MODEL [--base-url URL] [--api-key KEY] [--concurrency K]
@@ -320,7 +320,7 @@ def _run_units(units: list[tuple[int, int]]) -> list[tuple[int, int, dict | None
 
 
 def evaluate(cfg: EvalConfig, progress: bool = True, policy=None, *, journal: str | Path | None = None,
-             overwrite: bool = False, api_key: str | None = None) -> dict:
+             overwrite: bool = False, api_key: str | None = None, ray: str | None = None) -> dict:
     """Run every episode of ``cfg`` (in ``cfg.workers`` processes) and return ``{"meta", "episodes"}``.
 
     ``policy``: an already built :class:`trainers.policies.Policy` to score instead of building ``cfg.policy``
@@ -328,13 +328,17 @@ def evaluate(cfg: EvalConfig, progress: bool = True, policy=None, *, journal: st
     ``journal``: a :class:`Journal` file: finished episodes are appended to it, and the episodes it already
     holds for this config are not run again (the CLI uses ``DIR/episodes.partial.jsonl``); ``overwrite``
     starts it over when it holds another config's. ``api_key``: the key of an ``openai:`` policy (None:
-    ``OPENAI_API_KEY``). An ``openai:`` policy named by ``cfg.policy`` runs ``cfg.served.concurrency`` episodes
+    ``OPENAI_API_KEY``). ``ray``: a Ray address (``local``, ``auto``, ``HOST:PORT``): each block is a Ray task
+    (:func:`gizmo_gym.workers.run_in_ray`; ``cfg.workers`` is not used), the same episodes as a local run; not for
+    an in-memory or ``openai:`` policy. An ``openai:`` policy named by ``cfg.policy`` runs ``cfg.served.concurrency`` episodes
     at once (:func:`trainers.served.run_served`); its transport failures stay in ``episodes`` (with
     ``transport_error``), outside the tables, and are counted in ``meta["transport_failures"]``.
     """
     cfg.validate()
     if policy is not None and cfg.workers != 1:
         raise ConfigError(f"workers: an in-memory policy runs in this process only (workers 1), got {cfg.workers}")
+    if ray is not None and (policy is not None or is_served(cfg.policy)):
+        raise ConfigError("--ray: an in-memory or openai: policy runs in this process only (drop --ray)")
     source = TaskSource(cfg.tasks, cfg.real, cfg.num, cfg.seed, cfg.first_task)
     shard = parse_shard(cfg.shard)
     blocks = [list(range(b, min(b + BLOCK, len(source)))) for b in range(0, len(source), BLOCK)]
@@ -366,7 +370,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True, policy=None, *, journal: st
             cache: dict = {}
             run_served(cfg, [u for u in units if u not in results],
                        lambda k, j: _prepare(cfg, source, k, j, cache), finish, api_key=api_key)
-        elif cfg.workers == 1:
+        elif cfg.workers == 1 and ray is None:
             mod._worker_setup(cfg, policy)
             try:
                 for u in units:
@@ -382,7 +386,14 @@ def evaluate(cfg: EvalConfig, progress: bool = True, policy=None, *, journal: st
             jobs = [todo for b in blocks if (todo := [(k, j) for k in b for j in range(len(cfg.initializers))
                                                       if (k, j) not in results])]
             os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the spawned workers
-            for res in run_in_processes(mod._run_units, jobs, cfg.workers, setup=mod._worker_setup, setup_args=(cfg,)):
+            if ray is not None:
+                from gizmo_gym.workers import run_in_ray
+
+                done = run_in_ray(mod._run_units, jobs, ray, setup=mod._worker_setup, setup_args=(cfg,),
+                                  label=lambda job: f"block {job[0][0] // BLOCK} (tasks {job[0][0]}..{job[-1][0]})")
+            else:
+                done = run_in_processes(mod._run_units, jobs, cfg.workers, setup=mod._worker_setup, setup_args=(cfg,))
+            for res in done:
                 for k, j, rec in res:  # a block's episodes reach the journal when the block is done
                     finish(k, j, rec)
     finally:
@@ -393,7 +404,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True, policy=None, *, journal: st
     episodes = [results[u] for u in units if results.get(u) is not None]
     meta = {"policy": cfg.policy + (" (images blanked)" if cfg.blank_images else ""), "tasks": source.name, "num_tasks": sum(map(len, blocks)), "config": asdict(cfg),
             "num_episodes": len(episodes), "wall_s": wall, "workers": cfg.workers, "hard": cfg.hard,
-            "resumed_episodes": resumed, **_episode_counts(episodes)}
+            "resumed_episodes": resumed, **({"ray": ray} if ray is not None else {}), **_episode_counts(episodes)}
     return {"meta": meta, "episodes": episodes}
 
 
@@ -504,6 +515,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--initializer", default=None, help="comma-separated initializers (default: all four) or 'stored'")
     p.add_argument("--hard", action="store_true", default=None, help="only the hard subset (paper Table 6); default initializer any6d")
     p.add_argument("--workers", type=int, default=None, help="worker processes (results identical for any count)")
+    p.add_argument("--ray", metavar="ADDRESS", default=None, help="run the blocks as Ray tasks on this cluster (auto, "
+                   "HOST:PORT, or local: start a local instance); same episodes; --workers is not used")
     p.add_argument("--shard", type=shard_arg, default=None, help="I/N: only shard I of N (blocks of 8 tasks)")
     p.add_argument("--image-size", type=int, default=None, help="observation image size (small is fine for noop/random/expert/icp)")
     p.add_argument("--num-views", type=int, default=None, help="main views, 1..4")
@@ -589,7 +602,8 @@ def main(argv=None) -> int:
             return 0
         cfg = config_from_args(a)
         journal = Path(cfg.out) / JOURNAL_NAME
-        result = evaluate(cfg, progress=not a.no_progress, journal=journal, overwrite=a.overwrite, api_key=a.api_key)
+        result = evaluate(cfg, progress=not a.no_progress, journal=journal, overwrite=a.overwrite, api_key=a.api_key,
+                          ray=a.ray)
         write_outputs(result, cfg.out, report=not a.no_report)
         journal.unlink(missing_ok=True)  # the outputs hold every episode now
         print((Path(cfg.out) / "results.md").read_text())
