@@ -40,9 +40,12 @@ def shard_bytes(out):
 def test_generate_with_ray_writes_the_local_runs_files(tmp_path):
     cfg = DataConfig(num=6, seed=3, shard_size=2, inject_prob=0.9, env=EnvConfig(image_size=32), workers=2)
     local = generate(cfg, tmp_path / "local", progress=False)
-    gen = context_generation()
+    import expert.generate as g
+
+    gen, env = context_generation(), g._worker_env
     remote = generate(replace(cfg, workers=1), tmp_path / "ray", progress=False, ray="local")
-    assert context_generation() == gen  # the shards rendered in the Ray workers, not in this process
+    # the shards were rolled out and rendered in the Ray workers: no env and no GL context made in this process
+    assert context_generation() == gen and g._worker_env is env
     assert remote["shards"] == local["shards"] and len(remote["shards"]) == 3
     assert remote["fingerprint"] == local["fingerprint"] and remote["conversations"] == 6
     assert shard_bytes(tmp_path / "ray") == shard_bytes(tmp_path / "local")
