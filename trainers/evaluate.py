@@ -432,7 +432,8 @@ def write_outputs(result: dict, out: str | Path, report: bool = True) -> dict:
     (out / "episodes.json").write_text(json.dumps(episodes))
     columns = HARD_COLUMNS if meta.get("hard") else COLUMNS
     md = [f"Policy `{meta['policy']}` on {meta['tasks']} ({meta['num_tasks']} tasks, {meta['num_episodes']} episodes"
-          f"{', hard subset' if meta.get('hard') else ''}); {meta['wall_s']:.1f} s with {meta['workers']} worker(s)."
+          f"{', hard subset' if meta.get('hard') else ''}); {meta['wall_s']:.1f} s "
+          + (f"as Ray tasks ({meta['ray']})." if meta.get("ray") else f"with {meta['workers']} worker(s).")
           + _served_line(meta), "", format_markdown(rows, meta["policy"], columns)]
     (out / "results.md").write_text("\n".join(md) + "\n")
     with open(out / "results.csv", "w", newline="") as f:
