@@ -208,7 +208,7 @@ def test_cli_writes_its_shard_and_reports_bad_values_as_usage_errors(generated, 
 
 @pytest.mark.parametrize("text, extra, message", [
     ("inject_prob: .nan\n", [], "{p}: inject_prob: expected a number from 0 to 1, got nan"),
-    ("initializers: []\n", [], "{p}: initializers: expected a non-empty list of ['random', 'boxer', 'any6d', 'sam3d', 'yaw'], got []"),
+    ("initializers: []\n", [], "{p}: initializers: expected a non-empty list of ['random', 'boxer', 'any6d', 'sam3d', 'yaw', 'shift'], got []"),
     ("max_image_turns: 0\n", [], "{p}: max_image_turns: expected an integer >= 1 or null, got 0"),
     ("env:\n  task_config: {d}/missing.yaml\n", [], "{p}: env.task_config: no such file or directory: {d}/missing.yaml"),
     ("env:\n  task_config: {d}/tasks.yaml\n", [], "env.task_config: config: {d}/tasks.yaml: unknown config key(s) bogus"),
