@@ -30,13 +30,13 @@ def test_the_chain_learns_an_image_dependent_skill_that_grpo_keeps(tmp_path, mon
     from trainers.grpo_trainer import GRPORunConfig
 
     monkeypatch.chdir(ROOT)  # the configs name files relative to the repository root
-    data = _yaml(tmp_path / "data.yaml", "configs/data/skill.yaml", num=320)
+    data = _yaml(tmp_path / "data.yaml", "configs/data/skill.yaml")  # the demo's 600 conversations
     sft = _yaml(tmp_path / "sft.yaml", "configs/sft/skill.yaml", model=f"tiny@28:{tmp_path}/tiny",
                 dataset=str(tmp_path / "expert"), data_config=str(data), output_dir=str(tmp_path / "sft"))
     ev = _yaml(tmp_path / "eval.yaml", "configs/eval/skill.yaml", num=32, report_samples=0)
     cfg = apply_overrides(load_config(ROOT / "configs/grpo/skill.yaml", GRPORunConfig), [
         f"model={tmp_path}/sft/final", f"init_sft_config={sft}", f"eval_config={ev}", f"output_dir={tmp_path}/grpo",
-        "init_select={target_reward: 0.95, tasks: 32}", "iterations=4", "curve_every=2"])
+        "iterations=4", "curve_every=2"])  # the demo's start pick (48 validation tasks), 4 GRPO iterations
     summary = grpo.train(cfg)
 
     table = json.loads((tmp_path / "grpo" / "heldout" / "table.json").read_text())
