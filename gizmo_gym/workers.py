@@ -140,7 +140,8 @@ def run_in_ray(fn: Callable, jobs: Iterable, address: str, *, setup: Callable | 
     Ray is started with ``ray.init(address=address)`` (``"local"``: a new local instance with this machine's
     CPUs; ``"auto"``: the cluster this machine belongs to; or ``HOST:PORT``) and shut down afterwards, unless
     it is already initialised in this process (then that instance is used and left running). Tasks are not
-    retried. ``fn`` and ``setup`` must be importable on the workers (the package installed there; paths in
+    retried, and not cancelled when the caller stops early or a job fails (a Ray started here is shut down;
+    on a joined cluster the rest run to their end). ``fn`` and ``setup`` must be importable on the workers (the package installed there; paths in
     the jobs must name the same files on every node).
 
     Args:
@@ -195,10 +196,10 @@ def run_in_ray(fn: Callable, jobs: Iterable, address: str, *, setup: Callable | 
                                  f"{' '.join(str(e).split())[:300]})") from e
             refs.pop(ref)
     finally:
-        for ref in refs:
-            try:
-                ray.cancel(ref)
-            except Exception:  # already finished or gone
-                pass
+        # No ray.cancel on the tasks still out: a cancel that races a task's own completion aborts the driver
+        # process in Ray's core worker ("Check failed: it != submissible_tasks_.end()", ray-project/ray#54846;
+        # seen here in CI with ray 2.61). A Ray started here is shut down, which ends its workers; on a cluster
+        # joined here the remaining tasks run to their end and their results are dropped.
+        refs.clear()
         if started:
             ray.shutdown()

@@ -85,13 +85,20 @@ def test_evaluate_cli_ray_task_error_is_one_line_naming_the_block(tmp_path, caps
     assert err.startswith("error: block 0 (tasks 0..7): ") and "no-such-policy" in err
 
 
-def test_run_in_ray_error_keeps_its_type_and_names_the_job():
+def test_run_in_ray_error_keeps_its_type_and_names_the_job(monkeypatch):
+    import ray
+
     from gizmo_gym.errors import ConfigError
     from gizmo_gym.sharding import parse_shard
 
+    # ray.cancel racing a task's completion aborts the whole driver (ray-project/ray#54846; it killed a CI run
+    # here): a failed job must stop the run without cancelling the tasks still out.
+    cancelled = []
+    monkeypatch.setattr(ray, "cancel", lambda *a, **k: cancelled.append(a))
     with pytest.raises(ConfigError) as e:
         list(run_in_ray(parse_shard, ["0/2", "2/2", "1/2"], "local", label=lambda job: f"spec {job}"))
     assert str(e.value) == "spec 2/2: shard: expected I/N with N >= 1 and 0 <= I < N, got '2/2'"
+    assert cancelled == []
     assert list(run_in_ray(parse_shard, ["0/2", "1/3"], "local")) == [(0, 2), (1, 3)]
 
 
