@@ -200,18 +200,22 @@ def build_processor(tokenizer=None, image_size: int = 112):
     return cls(image_processor=image_processor, tokenizer=tokenizer, chat_template=CHAT_TEMPLATE)
 
 
-def build_model(tokenizer, seed: int = 0):
+def build_model(tokenizer, seed: int = 0, context: int | None = None):
     """A random-init ``Qwen2_5_VLForConditionalGeneration`` sized by :data:`TEXT_CONFIG` / :data:`VISION_CONFIG`.
 
     Args:
         tokenizer: the tokenizer whose vocabulary and special-token ids the model uses.
         seed: torch seed for the initial weights.
+        context: ``max_position_embeddings`` (``None``: :data:`TEXT_CONFIG`'s 8,192). It holds no parameters
+            (the rotary frequencies do not depend on it), so the weights of a seed are the same for any value;
+            the trainers' budget check reads it as the model's context length.
     """
     import torch
     from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SPECIAL_TOKENS}
     text = dict(TEXT_CONFIG, vocab_size=len(tokenizer), bos_token_id=ids["<|endoftext|>"],
+                **({"max_position_embeddings": int(context)} if context is not None else {}),
                 eos_token_id=ids[END_OF_TURN], pad_token_id=ids["<|endoftext|>"])
     config = Qwen2_5_VLConfig(
         text_config=text,
@@ -230,7 +234,8 @@ def build_model(tokenizer, seed: int = 0):
     return model
 
 
-def build_tiny_vlm(out_dir: str | Path, seed: int = 0, image_size: int = 112, overwrite: bool = False) -> Path:
+def build_tiny_vlm(out_dir: str | Path, seed: int = 0, image_size: int = 112, overwrite: bool = False,
+                   context: int | None = None) -> Path:
     """Build the tiny VLM and its processor and ``save_pretrained`` both into ``out_dir``.
 
     Args:
@@ -238,6 +243,7 @@ def build_tiny_vlm(out_dir: str | Path, seed: int = 0, image_size: int = 112, ov
         seed: seed of the weights and of the tokenizer corpus.
         image_size: the processor's image side in pixels (see :func:`build_processor`).
         overwrite: rebuild even when ``out_dir`` already holds a model; otherwise an existing build is reused.
+        context: the model's context length (see :func:`build_model`; ``None``: 8,192).
 
     Returns:
         The directory, loadable with ``AutoModelForImageTextToText`` / ``AutoProcessor.from_pretrained``.
@@ -248,7 +254,7 @@ def build_tiny_vlm(out_dir: str | Path, seed: int = 0, image_size: int = 112, ov
         return out
     out.mkdir(parents=True, exist_ok=True)
     processor = build_processor(build_tokenizer(seed=seed), image_size=image_size)
-    model = build_model(processor.tokenizer, seed=seed)
+    model = build_model(processor.tokenizer, seed=seed, context=context)
     model.save_pretrained(out)
     processor.save_pretrained(out)
     return out
@@ -264,14 +270,16 @@ def built_image_size(out_dir: str | Path) -> int:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """CLI: ``python -m trainers.tiny --out DIR [--seed S] [--image-size PX] [--overwrite]``."""
+    """CLI: ``python -m trainers.tiny --out DIR [--seed S] [--image-size PX] [--context N] [--overwrite]``."""
     ap = argparse.ArgumentParser(prog="python -m trainers.tiny", description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--image-size", type=int, default=112)
+    ap.add_argument("--context", type=int, default=None, help="max_position_embeddings (default 8192)")
     ap.add_argument("--overwrite", action="store_true")
     args = ap.parse_args(argv)
-    out = build_tiny_vlm(args.out, seed=args.seed, image_size=args.image_size, overwrite=args.overwrite)
+    out = build_tiny_vlm(args.out, seed=args.seed, image_size=args.image_size, overwrite=args.overwrite,
+                         context=args.context)
     print(f"tiny VLM written to {out}")
 
 
