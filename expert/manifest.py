@@ -84,6 +84,8 @@ def fingerprint(cfg) -> dict:
 
     env = {k: v for k, v in dataclasses.asdict(cfg.env).items() if k not in ("tasks", "task_config")}
     rows = {"env": env, **{k: getattr(cfg, k) for k in ROW_FIELDS}}
+    if cfg.env.image_history is not None and cfg.history == "full":
+        rows["window_rows"] = "per_turn"  # expert.rollout.windowed_rows (sets written before had one row)
     fp = {"generator": GENERATOR_VERSION, "gizmo_gym": gizmo_gym.__version__, "config": rows, "tasks": _task_source(cfg.env)}
     return json.loads(json.dumps(fp))  # tuples -> lists, as read back from the file
 

@@ -33,6 +33,24 @@ def conversation_task(env, cfg: DataConfig, i: int):
     return T.generate_task(dataclasses.replace(base.task_config, initializer=init), seed)
 
 
+def windowed_rows(base, meta: dict, observations: list, actions: list[str], train: list[bool]) -> list[dict]:
+    """The rows of an episode under an image window of ``N = base.image_history`` newest observations, each turn
+    trained on exactly the conversation the policy acts from at that turn (what evaluation and GRPO show it):
+    turns ``0 .. N-1`` in one conversation (no image is dropped yet), then one row per later turn ``t`` holding
+    turns ``0 .. t`` with the window at ``t`` and only its last action trained (``turn: t``). A later turn whose
+    action is an injected error (not trained) gives no row."""
+    n = base.image_history
+    conv = base.conversation(observations[:n], actions[:n], train=train[:n], as_pil=False)
+    rows = [{**meta, "messages": conv["messages"], "images": conv["images"], "train": train[:n]}] if any(train[:n]) else []
+    for t in range(n, len(actions)):
+        if not train[t]:
+            continue
+        flags = [False] * t + [True]
+        conv = base.conversation(observations[:t + 1], actions[:t + 1], train=flags, as_pil=False)
+        rows.append({**meta, "turn": t, "messages": conv["messages"], "images": conv["images"], "train": flags})
+    return rows
+
+
 def rollout_conversation(env, cfg: DataConfig, i: int, timings: dict | None = None) -> list[dict]:
     """Roll conversation ``i`` out in ``env`` (built by ``gizmo_gym.make_env(cfg.env)``).
 
@@ -44,7 +62,8 @@ def rollout_conversation(env, cfg: DataConfig, i: int, timings: dict | None = No
             and ``convert``.
 
     Returns:
-        The conversation's dataset rows: one, or one per visited state with ``history: none``.
+        The conversation's dataset rows: one; one per visited state with ``history: none``; under an image
+        window (``env.image_history``) of an episode longer than it, :func:`windowed_rows`.
 
     Raises:
         RuntimeError: the expert emitted an action the env rejected (a bug in the expert).
@@ -87,9 +106,12 @@ def rollout_conversation(env, cfg: DataConfig, i: int, timings: dict | None = No
         "final_rotation_error_deg": turn_metrics[-1]["rotation_error_deg"], "final_add_sb_rel": turn_metrics[-1]["add_sb_rel"],
     }
     rows = []
-    if cfg.history == "full":
+    window = base.image_history
+    if cfg.history == "full" and (window is None or len(actions) <= window):  # every turn saw all its images
         conv = base.conversation(observations, actions, train=train, as_pil=False)
         rows.append({**meta, "messages": conv["messages"], "images": conv["images"], "train": train})
+    elif cfg.history == "full":  # an image window: each turn trained on the context it is acted from
+        rows += windowed_rows(base, meta, observations, actions, train)
     else:  # "none": each visited state alone, labelled with the whole remaining correction (or stop)
         full = ExpertPolicy(seed=seed)
         for t, ob in enumerate(observations):

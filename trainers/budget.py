@@ -496,7 +496,8 @@ def run_limits(cfg) -> RunLimits:
         return RunLimits(kind="grpo", model=model, env=cfg.env, env_source="the config's env", env_known=True,
                          system_prompt=cfg.system_prompt or _env_prompt(cfg.env),
                          assistant_tokens=cfg.max_new_tokens_per_turn,
-                         turns=cfg.env.max_turns, max_image_turns=None, limit_name="max_completion_length",
+                         turns=cfg.env.max_turns, max_image_turns=cfg.env.image_history,
+                         limit_name="max_completion_length",
                          limit=cfg.max_completion_length, bytes_per_value=bytes_per_value,
                          gradient_checkpointing=cfg.gradient_checkpointing)
     env, source, known, window, history = _sft_env(cfg)

@@ -161,9 +161,11 @@ class GRPORunConfig:
     """``KEY=VALUE`` overrides of ``init_sft_config`` (like ``--set``), e.g. ``[seed=1, output_dir=runs/s1/sft]``
     for another training seed of the whole chain."""
     init_select: InitSelection | None = None
-    """Start GRPO from the SFT checkpoint (``checkpoint-*`` or ``final`` beside ``model``) whose greedy reward on
-    validation tasks of ``eval_config``'s family is nearest ``target_reward`` (:class:`trainers.heldout.InitSelection`);
-    ``None`` starts from ``model``. Needs ``eval_config``."""
+    """Start GRPO from the first SFT checkpoint (``checkpoint-*`` or ``final`` beside ``model``) whose greedy reward
+    on validation tasks of ``eval_config``'s family reaches ``target_reward`` (else the best), or with
+    ``bisect_steps`` from the point between it and the checkpoint before it nearest the target
+    (:class:`trainers.heldout.InitSelection`; the point is written to ``output_dir/start/``); ``None`` starts from
+    ``model``. Needs ``eval_config``."""
     eval_config: str | None = None
     """An evaluation YAML (``configs/eval/*.yaml``) naming the held-out test tasks: before and during training the
     greedy held-out reward curve (``curve_every``), after it the table of noop, random, the start, the final
@@ -178,9 +180,7 @@ class GRPORunConfig:
     def __post_init__(self):
         if self.system_prompt is not None and self.env.system_prompt not in (None, self.system_prompt):
             raise ConfigError("system_prompt and env.system_prompt differ; set only env.system_prompt")
-        if self.env.image_history is not None:
-            raise ConfigError(f"env.image_history: {self.env.image_history}: GRPO rollouts keep every image of the "
-                              f"episode (one token sequence per rollout); set it to null")
+        self.env.validate()  # a bad env option is a one-line error at load, not at the first reset
         if isinstance(self.init_select, dict):
             self.init_select = from_dict(InitSelection, self.init_select, prefix="init_select.")
         if self.init_select is not None:
@@ -421,38 +421,49 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
 
     def _batch_tensors(self, sampled: SampledGroups) -> dict:
         """The groups as the batch TRL's loss takes: left-padded prompts, right-padded completions (env tokens
-        have ``tool_mask`` 0), sampler log-probs, image tensors and advantages (0 for filler groups)."""
+        have ``tool_mask`` 0), sampler log-probs, image tensors and advantages (0 for filler groups).
+
+        A row is a training sample (:meth:`~trainers.rollouts.Rollout.samples`): a whole rollout, or under an image
+        window (``env.image_history``) one turn of it, every turn carrying its rollout's advantage. TRL cuts the
+        rows into ``steps_per_generation`` equal micro-batches, so windowed rows are padded to a multiple of it
+        with copies of the last row whose ``tool_mask`` is 0 (no loss, no token count)."""
         device = self.accelerator.device
         flat = [r for g in sampled.groups for r in g]
         rewards = torch.tensor(env_final_reward(None, [r.reward for r in flat]), dtype=torch.float32)
-        advantages = group_advantages(rewards, self.num_generations)
+        per_rollout = group_advantages(rewards, self.num_generations)
         if sampled.unfilled:  # filler groups carry no signal by construction
-            advantages[len(flat) - sampled.unfilled * self.num_generations:] = 0.0
+            per_rollout[len(flat) - sampled.unfilled * self.num_generations:] = 0.0
+        rows = [smp for r in flat for smp in r.samples()]
+        advantages = torch.cat([per_rollout[i].repeat(len(r.samples())) for i, r in enumerate(flat)])
+        n_pad = -len(rows) % self.args.steps_per_generation
+        trained = [1] * len(rows) + [0] * n_pad
+        rows += [rows[-1]] * n_pad
+        advantages = torch.cat([advantages, torch.zeros(n_pad)])
 
         def padded(rows, value, side):
             return pad(rows, padding_value=value, padding_side=side).to(device)
 
         pad_id = self.processing_class.tokenizer.pad_token_id
-        completion_ids = padded([torch.tensor(r.ids[r.prompt_len:]) for r in flat], pad_id, "right")
-        prompt_ids = padded([torch.tensor(r.ids[:r.prompt_len]) for r in flat], pad_id, "left")
-        pixel_values, image_grid_thw = image_inputs(self.processing_class, [im for r in flat for im in r.images],
+        completion_ids = padded([torch.tensor(r.ids[r.prompt_len:]) for r in rows], pad_id, "right")
+        prompt_ids = padded([torch.tensor(r.ids[:r.prompt_len]) for r in rows], pad_id, "left")
+        pixel_values, image_grid_thw = image_inputs(self.processing_class, [im for r in rows for im in r.images],
                                                     self._gen_image_cache)
-        tool_mask = padded([torch.tensor(r.mask, dtype=torch.long) for r in flat], 0, "right")
-        completion_mask = padded([torch.ones(len(r.ids) - r.prompt_len, dtype=torch.long) for r in flat], 0, "right")
+        tool_mask = padded([torch.tensor(r.mask, dtype=torch.long) * t for r, t in zip(rows, trained)], 0, "right")
+        completion_mask = padded([torch.ones(len(r.ids) - r.prompt_len, dtype=torch.long) for r in rows], 0, "right")
         return {
             "prompt_ids": prompt_ids,
-            "prompt_mask": padded([torch.ones(r.prompt_len, dtype=torch.long) for r in flat], 0, "left"),
+            "prompt_mask": padded([torch.ones(r.prompt_len, dtype=torch.long) for r in rows], 0, "left"),
             "completion_ids": completion_ids,
             "completion_mask": completion_mask,
             "tool_mask": tool_mask,
             "advantages": advantages.to(device),
             # all processes' action tokens: TRL's dapo loss divides by it / num_processes, DDP averages
             "num_items_in_batch": self.accelerator.gather((completion_mask * tool_mask).sum()).sum(),
-            "sampling_per_token_logps": padded([torch.tensor(r.logps, dtype=torch.float32) for r in flat], 0.0,
+            "sampling_per_token_logps": padded([torch.tensor(r.logps, dtype=torch.float32) for r in rows], 0.0,
                                                "right"),
             "pixel_values": pixel_values.to(device),
             "image_grid_thw": image_grid_thw.to(device),
-            "num_images": [len(r.images) for r in flat],
+            "num_images": [len(r.images) for r in rows],
             "mm_token_type_ids": (torch.cat([prompt_ids, completion_ids], dim=1)
                                   == self.model.config.image_token_id).long(),
         }
@@ -483,7 +494,8 @@ class GizmoGRPOTrainer(FullWeightsResume, GRPOTrainer):
         local = {"rank": self.accelerator.process_index, "seeds": list(seeds), "rewards": [r.reward for r in flat],
                  "all_rewards": list(sampled.all_rewards), "turns": [r.turns for r in flat],
                  "valid": [bool(r.valid) for r in flat], "stopped": [bool(r.stopped) for r in flat],
-                 "action_tokens": loss_mask.sum(dim=1).tolist(), "images": list(batch["num_images"]),
+                 "action_tokens": [sum(sum(smp.mask) for smp in r.samples()) for r in flat],
+                 "images": [sum(len(smp.images) for smp in r.samples()) for r in flat],
                  "groups_sampled": sampled.sampled, "rejected": dict(sampled.rejected), "rounds": sampled.rounds,
                  "unfilled_groups": sampled.unfilled, "rollout_s": t_rollout, "old_logps_s": t_old,
                  "generate_s": sampled.generate_s, "env_s": sampled.env_s}

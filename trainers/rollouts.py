@@ -15,6 +15,12 @@ all turns of all rollouts in lock-step batches:
 4. a rollout *completes* when its episode ends; it does not complete when its conversation would outgrow
    ``max_completion_length`` first.
 
+Under an image window (the env's ``image_history: N``) the history is re-written every turn (older images give
+way to a text marker), so a rollout is not one sequence: every turn the env host builds the next prompt from the
+whole windowed conversation (:func:`history_prompt`), the sampled turn is closed as a :class:`TurnSample` (the
+exact prompt the sampler continued, then its tokens) and :meth:`Rollout.samples` gives the turns as the training
+samples; the budget then bounds the newest prompt after the first one.
+
 Where the envs run: with ``workers=0`` in this process; with ``workers=N`` in N spawned worker processes (one GL
 context each), group ``g`` in worker ``g % N`` for all its turns. Either way one :class:`EnvHost` per process
 holds the envs, resets them, steps them and turns each observation into the tokens and images the rollout
@@ -77,7 +83,7 @@ from trainers.generation import Generation, encode_text
 from trainers.recipe import filter_groups
 
 __all__ = ["DATASET_SEED_STRIDE", "HELD_OUT_SEED_BASE", "EnvHost", "EnvOutcome", "Rollout", "RolloutCollector",
-           "SampledGroups", "dataset_task_seeds", "held_out_seeds", "refill_seed"]
+           "SampledGroups", "TurnSample", "dataset_task_seeds", "history_prompt", "held_out_seeds", "refill_seed"]
 
 DATASET_SEED_STRIDE = 7919
 """Prime stride between the dataset task-seed streams of run seeds (see the module docstring)."""
@@ -133,6 +139,31 @@ class Rollout:
     """Every action was valid."""
     stopped: bool = False
     """The episode ended with a valid ``stop``."""
+    first_prompt_len: int = 0
+    """Tokens of the first prompt (the token budget counts what follows it)."""
+    turn_samples: list = field(default_factory=list)
+    """With an image window (``env.image_history``): the closed turns, each a :class:`TurnSample` of the context
+    the sampler saw at that turn and the tokens it produced; ``ids`` / ``images`` are then the open turn's."""
+
+    def samples(self) -> list:
+        """The training samples of this rollout: itself (one sequence: full history), or its turns (a window)."""
+        return self.turn_samples if self.turn_samples else [self]
+
+
+@dataclass
+class TurnSample:
+    """One turn of a rollout under an image window: the exact context the sampler was given and its tokens."""
+
+    ids: list
+    """The turn's prompt (the windowed conversation so far, as given to the sampler), then the sampled tokens."""
+    prompt_len: int
+    """Tokens of the prompt."""
+    images: list
+    """The prompt's images, in placeholder order."""
+    mask: list
+    """Per token after the prompt: 1 (every token of a turn sample is sampled)."""
+    logps: list
+    """Per token after the prompt: the sampler's log-prob."""
 
 
 @dataclass
@@ -175,13 +206,26 @@ class EnvOutcome:
     the user message, the assistant generation prompt)."""
     images: list | None = None
     """Unless ``done``: its images (PIL), in placeholder order."""
+    restart: bool = False
+    """``ids`` / ``images`` are the whole next prompt (an image window re-writes the history each turn), not a
+    suffix to append."""
 
 
 def first_prompt(env, obs, processor, system_prompt: str | None) -> tuple[list[int], list]:
     """``(ids, images)`` of a rollout's first prompt: the conversation of the first observation (``system_prompt``,
     or the env's own conversation when ``None``) through the chat template, ending with the generation prompt."""
-    conv = (env.unwrapped.conversation([obs], []) if system_prompt is None
-            else build_conversation([obs], [], system_prompt=system_prompt))
+    return history_prompt(env, [obs], [], processor, system_prompt)
+
+
+def history_prompt(env, observations: list, actions: list[str], processor,
+                   system_prompt: str | None) -> tuple[list[int], list]:
+    """``(ids, images)`` of the prompt for the next action after ``observations`` and the ``actions`` taken: the
+    env's conversation (its ``image_history`` window applied; ``system_prompt`` replacing the env's when given)
+    through the chat template, ending with the generation prompt."""
+    u = env.unwrapped
+    conv = (u.conversation(observations, actions) if system_prompt is None else
+            build_conversation(observations, actions, system_prompt=system_prompt,
+                               max_image_turns=getattr(u, "image_history", None)))
     text = processor.apply_chat_template(conv["messages"], tokenize=False, add_generation_prompt=True)
     return list(encode_text(processor, text, conv["images"])), list(conv["images"])
 
@@ -200,6 +244,8 @@ class EnvHost:
         self.env_factory, self.processor = env_factory, processor
         self.group_size, self.system_prompt = group_size, system_prompt
         self.envs: list = []
+        self.history: dict = {}
+        """Per slot, under an image window: ``(observations, action texts)`` of its episode so far."""
         self.busy_s = 0.0
         """Seconds spent in :meth:`start` and :meth:`step` so far."""
 
@@ -224,6 +270,8 @@ class EnvHost:
                 if share is not None:
                     share(lead)
                 obs, _ = env.reset(seed=int(seeds[i // K]), options={"task": lead.task})
+            if getattr(env.unwrapped, "image_history", None) is not None:
+                self.history[i] = ([obs], [])
             out.append(first_prompt(env, obs, self.processor, self.system_prompt))
         self.busy_s += time.perf_counter() - t0
         return out
@@ -239,6 +287,13 @@ class EnvHost:
             valid = bool(info["action"]["valid"])
             if terminated or truncated:
                 out.append(EnvOutcome(True, float(reward), valid, valid and info["action"]["name"] == "stop"))
+                continue
+            if slot in self.history:  # an image window: the next prompt is the whole windowed history again
+                observations, actions = self.history[slot]
+                observations.append(obs)
+                actions.append(text)
+                ids, imgs = history_prompt(self.envs[slot], observations, actions, self.processor, self.system_prompt)
+                out.append(EnvOutcome(False, float(reward), valid, False, ids, imgs, restart=True))
                 continue
             imgs = [Image.fromarray(im) for im in observation_images(obs)]
             msg = {"role": "user", "content": user_content(str(obs["prompt"]), len(imgs))}
@@ -393,7 +448,7 @@ class RolloutCollector:
                                        if mine}):
             for i, (ids, images) in zip(on[h], prompts):
                 env = None if self.workers else self._host.envs[place[i][1]]
-                rollouts[i] = Rollout(env=env, ids=ids, prompt_len=len(ids), images=images)
+                rollouts[i] = Rollout(env=env, ids=ids, prompt_len=len(ids), images=images, first_prompt_len=len(ids))
         self.timings["env_s"] += time.perf_counter() - t0
         while self._any(bool(active := [i for i, r in enumerate(rollouts) if not r.done])):
             t0 = time.perf_counter()
@@ -418,17 +473,27 @@ class RolloutCollector:
     def _start(self, env, obs) -> Rollout:
         """The rollout of ``env``'s first observation ``obs`` (:func:`first_prompt`)."""
         ids, images = first_prompt(env, obs, self.processor, self.system_prompt)
-        return Rollout(env=env, ids=ids, prompt_len=len(ids), images=images)
+        return Rollout(env=env, ids=ids, prompt_len=len(ids), images=images, first_prompt_len=len(ids))
 
     def _append(self, r: Rollout, out: EnvOutcome) -> None:
-        """Append the env's answer to a sampled turn (or finish the rollout)."""
+        """Append the env's answer to a sampled turn (or finish the rollout). Under an image window the sampled
+        turn is closed as a :class:`TurnSample` and the env's whole next prompt becomes the open context."""
         r.valid = r.valid and out.valid
+        if r.turn_samples or out.restart:  # (a one-turn episode is its own single sample either way)
+            r.turn_samples.append(TurnSample(ids=list(r.ids), prompt_len=r.prompt_len, images=list(r.images),
+                                             mask=list(r.mask), logps=list(r.logps)))
         if out.done:
             r.done, r.completed, r.reward, r.stopped = True, True, out.reward, out.stopped
             return
-        used = len(r.ids) - r.prompt_len + len(out.ids) + self.max_new_tokens_per_turn
+        if out.restart:  # the context the next turn is sampled from, relative to the first prompt
+            used = len(out.ids) - r.first_prompt_len + self.max_new_tokens_per_turn
+        else:
+            used = len(r.ids) - r.prompt_len + len(out.ids) + self.max_new_tokens_per_turn
         if used > self.max_completion_length:
             r.done, r.completed = True, False  # the conversation outgrew its budget mid-episode
+            return
+        if out.restart:
+            r.ids, r.prompt_len, r.images, r.mask, r.logps = list(out.ids), len(out.ids), list(out.images), [], []
             return
         r.ids += out.ids
         r.mask += [0] * len(out.ids)

@@ -109,6 +109,41 @@ def test_history_none_writes_one_example_per_turn(tmp_path):
         assert turns[-1][1] == "stop" and all(n in ("update_pose", "stop") for _, n in turns)
 
 
+def test_an_image_window_trains_every_turn_once_on_the_context_it_acts_from(tmp_path):
+    # the same episodes with full history are the reference: the window changes the conversations, not the actions
+    full_cfg = tiny_cfg(num=3, inject_prob=0.5, env=EnvConfig(image_size=64, max_turns=6))
+    win_cfg = tiny_cfg(num=3, inject_prob=0.5, env=EnvConfig(image_size=64, max_turns=6, image_history=1))
+    generate(full_cfg, tmp_path / "full", progress=False)
+    generate(win_cfg, tmp_path / "win", progress=False)
+    full = {row["index"]: row for row in load_conversations(tmp_path / "full")}
+    trained_full, trained_win = set(), set()
+    for i, row in full.items():
+        trained_full |= {(i, t) for t, flag in enumerate(row["train"]) if flag}
+    n_rows = 0
+    for row in load_conversations(tmp_path / "win"):
+        n_rows += 1
+        i, ref = row["index"], full[row["index"]]
+        users = [m for m in row["messages"] if m["role"] == "user"]
+        acts = [m for m in row["messages"] if m["role"] == "assistant"]
+        t = len(acts) - 1  # the row's last turn
+        assert [m["content"][0]["text"] for m in acts] == [m["content"][0]["text"] for m in ref["messages"]
+                                                            if m["role"] == "assistant"][:t + 1]
+        ref_users = [m for m in ref["messages"] if m["role"] == "user"]
+        n_img = [sum(p["type"] == "image" for p in m["content"]) for m in ref_users]
+        if row["turn"] == -1:  # turn 0 alone: nothing is dropped yet, the reference's first turn
+            assert t == 0 and row["train"] == ref["train"][:1] and row["messages"] == ref["messages"][:3]
+        else:
+            assert row["turn"] == t >= 1 and row["train"] == [False] * t + [True] and ref["train"][t]
+            for u, m in enumerate(users[:-1]):  # older turns keep their text, not their images
+                assert m["content"][0]["text"].endswith("(images of this turn omitted)")
+                assert [p["type"] for p in m["content"]] == ["text"]
+            assert sum(p["type"] == "image" for p in users[-1]["content"]) == n_img[t] == len(row["images"])
+            ref_t = ref["images"][sum(n_img[:t]):sum(n_img[:t + 1])]  # the reference's images of turn t
+            assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(row["images"], ref_t))
+        trained_win |= {(i, k) for k, flag in enumerate(row["train"]) if flag}
+    assert trained_win == trained_full and n_rows > len(full)  # every trained turn once, in its own context
+
+
 def test_preview_html(generated, tmp_path):
     cfg, out, ds = generated
     page = write_preview(ds, tmp_path / "p.html", n=2).read_text()

@@ -7,7 +7,8 @@ of rollout ``j`` of the task ``seed`` and returns ``(turns, reward, long_prompt_
 after ``turns`` actions with ``reward``; if ``long_prompt_turn`` is a turn number, the observation after that
 many actions carries a long prompt (to outgrow a token budget). ``history`` is the list of ``(slot, seed)``
 resets made before this one by every env of the factory. Each observation has one 56 px image, with the
-real env's ``prompt`` / ``images`` / ``image_valid`` keys.
+real env's ``prompt`` / ``images`` / ``image_valid`` keys. ``window`` is the envs' ``image_history`` (images of only
+the newest N observations in the conversation, as the real env's option).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ class ScriptedEnv:
         self.slot, self.factory = slot, factory
         self.unwrapped = self
         self.task = None
+        self.image_history = factory.window
 
     def _obs(self) -> dict:
         long = self.plan[2] is not None and self.turn == self.plan[2]
@@ -43,7 +45,7 @@ class ScriptedEnv:
         """The real env's conversation builder, with its default options."""
         from gizmo_gym.conversation import build_conversation
 
-        return build_conversation(observations, actions, train=train, as_pil=as_pil)
+        return build_conversation(observations, actions, train=train, as_pil=as_pil, max_image_turns=self.image_history)
 
     def step(self, text: str):
         self.turn += 1
@@ -55,8 +57,8 @@ class ScriptedEnv:
 class ScriptedEnvFactory:
     """Makes env ``i`` for rollout slot ``i`` and records every reset as ``(slot, seed)`` in ``resets``."""
 
-    def __init__(self, plan, k: int):
-        self.plan, self.k = plan, k
+    def __init__(self, plan, k: int, window: int | None = None):
+        self.plan, self.k, self.window = plan, k, window
         self.resets: list[tuple[int, int]] = []
         self.made = 0
 

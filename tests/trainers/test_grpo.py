@@ -50,8 +50,10 @@ def test_env_options_come_from_env_config_with_the_rl_defaults(tmp_path):
     part.write_text("model: m\noutput_dir: o\nsystem_prompt: ho\nenv:\n  system_prompt: hi\n")
     with pytest.raises(ConfigError, match="env.system_prompt"):
         load_config(part, GRPORunConfig)
-    part.write_text("model: m\noutput_dir: o\nenv:\n  image_history: 2\n")
-    with pytest.raises(ConfigError, match="env.image_history"):
+    part.write_text("model: m\noutput_dir: o\nenv:\n  image_history: 2\n")  # per-turn samples (test_grpo_recipe)
+    assert load_config(part, GRPORunConfig).env.image_history == 2
+    part.write_text("model: m\noutput_dir: o\nenv:\n  image_history: 0\n")
+    with pytest.raises(ConfigError, match=r"env\.image_history: expected an integer >= 1 or null, got 0"):
         load_config(part, GRPORunConfig)
 
 

@@ -116,6 +116,58 @@ def test_mixed_group_advantages_are_centred_unscaled_and_reach_every_action_toke
     assert abs(with_env.item() - loss.item()) > 1e-3  # the env tokens would matter if they were in the loss
 
 
+def test_an_image_window_trains_each_turn_on_the_context_it_was_sampled_from(tiny_vlm_dir, tmp_path):
+    from trainers.generation import image_inputs
+
+    s0, s1 = task_seed_dataset(2, 0)["task_seed"]
+    rewards = {s0: [0.0, 0.5, 1.125], s1: [0.625, 0.75, 0.75]}
+    turns = {s0: [3, 1, 2], s1: [1, 2, 2]}  # 11 turn samples in all
+    envs = ScriptedEnvFactory(lambda seed, k, _: (turns[seed][k], rewards[seed][k], None), k=3, window=1)
+    # 6 rollouts in micro-batches of 3: TRL cuts the rows into 2 equal parts, so 11 rows are padded to 12
+    trainer = _trainer(_cfg(tiny_vlm_dir, tmp_path / "out", num_generations=3, per_device_train_batch_size=3), envs)
+    assert trainer.args.steps_per_generation == 2
+    seen = []  # every context the sampler was given: (prompt ids, images)
+    sample = trainer.collector.generate_turn
+
+    def recording(rollouts):
+        seen.extend((list(r.ids), list(r.images)) for r in rollouts)
+        return sample(rollouts)
+
+    trainer.collector.generate_turn = recording
+    batch = _batch(trainer, [s0, s1])
+    n_turns = turns[s0] + turns[s1]
+    assert len(seen) == sum(n_turns) == 11 and len(batch["prompt_ids"]) == 12
+    # rows are rollout-major, turn-minor; the sampler saw turn t of every active rollout at call t
+    active = [[i for i, n in enumerate(n_turns) if n > t] for t in range(3)]
+    order = [(i, t) for t in range(3) for i in active[t]]
+    context = {it: seen[j] for j, it in enumerate(order)}
+    rows = [(i, t) for i, n in enumerate(n_turns) for t in range(n)]
+    tok = trainer.processing_class.tokenizer
+    for row, (i, t) in enumerate(rows):
+        prompt = batch["prompt_ids"][row][batch["prompt_mask"][row] == 1].tolist()
+        assert prompt == context[(i, t)][0]  # the exact tokens the sampler continued
+        real = batch["completion_mask"][row] == 1
+        assert torch.all(batch["tool_mask"][row][real] == 1)  # a turn sample holds sampled tokens only
+        text = tok.decode(prompt)
+        assert text.count("(images of this turn omitted)") == t and f"Turn {t + 1} of " in text
+    assert batch["num_images"] == [1] * 12  # the window: the newest observation's image only, at every turn
+    pixels, _ = image_inputs(trainer.processing_class, [im for i, t in rows for im in context[(i, t)][1]]
+                             + context[rows[-1]][1], {})
+    assert torch.equal(batch["pixel_values"].cpu(), pixels)  # each row's images are the ones the sampler saw
+
+    # every turn carries its rollout's group-centred advantage; the padding row carries nothing
+    per_rollout = torch.tensor([0.0, 0.5, 1.125, 0.625, 0.75, 0.75]) - torch.tensor([13 / 24] * 3 + [17 / 24] * 3)
+    expected = torch.cat([per_rollout[i:i + 1] for i, _ in rows] + [torch.zeros(1)])
+    assert torch.allclose(batch["advantages"], expected, atol=1e-6)
+    mask = _action_mask(batch)
+    assert int(mask[-1].sum()) == 0 and torch.equal(batch["completion_ids"][-1], batch["completion_ids"][-2])
+    assert int(batch["num_items_in_batch"]) == int(mask.sum()) == int(mask[:11].sum())
+    loss, grad = _token_grads(trainer, batch)
+    assert torch.allclose(grad, -expected[:, None] * _tis(batch) * mask / mask.sum(), atol=1e-7)
+    m = trainer._metrics["train"]
+    assert m["rollout/turns_mean"] == [sum(n_turns) / 6] and m["rollout/images_per_rollout"] == [sum(n_turns) / 6]
+
+
 def test_unfilled_groups_carry_advantage_zero_and_no_gradient(tiny_vlm_dir, tmp_path):
     s0, s1 = task_seed_dataset(2, 0)["task_seed"]
     plans = {s0: [(2, 0.5, None), (1, 1.0, None)],
