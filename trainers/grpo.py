@@ -144,10 +144,13 @@ def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> d
     if cfg.init_select is not None and model is None:
         start, selection = heldout.select_start_once(Path(cfg.model).parent, eval_cfg, cfg.init_select,
                                                      Path(cfg.output_dir) / "init_select.json")
-        print(f"== GRPO starts from {start} (the first SFT checkpoint whose validation reward reaches "
-              f"{cfg.init_select.target_reward}, else the best)")
+        how = (f"the point of two SFT checkpoints nearest {cfg.init_select.target_reward} after "
+               f"{cfg.init_select.bisect_steps} bisection steps" if cfg.init_select.bisect_steps else
+               f"the first SFT checkpoint whose validation reward reaches {cfg.init_select.target_reward}, else the best")
+        print(f"== GRPO starts from {start} ({how}; validation tasks)")
+        check_start_layout(cfg.env, start, cfg.allow_layout_mismatch)
         model, processor = load_model(start, cfg.dtype, cfg.attn_implementation), load_processor(start)
-    if model is None:
+    elif model is None:
         check_start_layout(cfg.env, start, cfg.allow_layout_mismatch)
     curve = None
     if eval_cfg is not None and cfg.curve_every > 0:

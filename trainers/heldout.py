@@ -30,8 +30,8 @@ from gizmo_gym.config import check_int, check_real
 from gizmo_gym.errors import ConfigError, GizmoError
 from trainers.evaluate import EvalConfig, evaluate, write_outputs
 
-__all__ = ["InitSelection", "ROWS", "score", "sft_checkpoints", "select_start", "select_start_once", "HeldOutCurve", "plot_curve",
-           "table_markdown", "combine_runs", "main"]
+__all__ = ["InitSelection", "ROWS", "score", "sft_checkpoints", "select_start", "select_start_once", "bisect_segment",
+           "interpolate_checkpoints", "HeldOutCurve", "plot_curve", "table_markdown", "combine_runs", "main"]
 
 #: The rows of the final table, in order (``start`` / ``final`` are the run's checkpoints).
 ROWS = ("noop", "random", "start", "start, images blanked", "final", "final, images blanked")
@@ -51,11 +51,19 @@ class InitSelection:
     first_task: int = 900_000
     """Index (generated: task seed) of the first validation task; far from the test tasks ``0 .. num - 1`` and
     from the training streams."""
+    bisect_steps: int = 0
+    """0: start from the checkpoint picked above. ``n > 0``: when that checkpoint ``B`` reaches the target and
+    follows a checkpoint ``A`` below it, search the segment of weights ``(1 - a) * A + a * B`` by ``n`` bisection
+    steps on ``a`` (validation reward below the target: search above ``a``, else below) and start from the point
+    scored nearest ``target_reward`` (ties: the smaller ``a``). The skill of a small model can appear within a
+    few SFT steps (docs/training.md "A skill from pixels"), so that no saved checkpoint has partial skill; a
+    point between the last one without it and the first one with it does. Full-weight checkpoints only."""
 
     def validate(self) -> "InitSelection":
         check_real("init_select.target_reward", self.target_reward, -10.0, 10.0)
         check_int("init_select.tasks", self.tasks, 1, 100_000)
         check_int("init_select.first_task", self.first_task, 0, 2**31 - 2)
+        check_int("init_select.bisect_steps", self.bisect_steps, 0, 30)
         return self
 
 
@@ -96,24 +104,97 @@ def sft_checkpoints(sft_dir: str | Path) -> list[Path]:
     return cks + ([d / "final"] if (d / "final").is_dir() else [])
 
 
-def select_start(sft_dir: str | Path, cfg: EvalConfig, sel: InitSelection) -> tuple[Path, list[dict]]:
+def select_start(sft_dir: str | Path, cfg: EvalConfig, sel: InitSelection,
+                 work_dir: str | Path | None = None) -> tuple[Path, list[dict]]:
     """Score the SFT checkpoints in step order on the validation tasks until one reaches ``sel.target_reward``;
-    return it (none reaches it: the best, the earliest of equals) and the rows of those scored."""
+    return it (none reaches it: the best, the earliest of equals) and the rows of those scored. With
+    ``sel.bisect_steps``, the segment before a checkpoint that reaches the target is searched
+    (:func:`bisect_segment`; its points are written under ``work_dir``) and the point nearest the target is
+    returned; its rows carry ``alpha``."""
     sel.validate()
     cks = sft_checkpoints(sft_dir)
     if not cks:
         raise ConfigError(f"init_select: no checkpoint-* or final/ in {sft_dir} to choose from")
     val = dataclasses.replace(cfg, num=sel.tasks, first_task=sel.first_task)
     rows = []
-    for ck in cks:
+    for i, ck in enumerate(cks):
         row = score(val, f"hf:{ck}")
         rows.append({"checkpoint": str(ck), **row})
         print(f"== validation ({sel.tasks} tasks from {sel.first_task}): {ck.name}: reward {row['reward']:.3f}, "
               f"valid {row['valid_rate']:.2f}")
         if row["reward"] >= sel.target_reward:
+            if sel.bisect_steps and i > 0 and row["reward"] > sel.target_reward:
+                if work_dir is None:
+                    raise ConfigError("init_select.bisect_steps: select_start needs a work_dir for the points")
+                return bisect_segment(cks[i - 1], ck, rows[-2]["reward"], row["reward"], val, sel, Path(work_dir),
+                                      rows)
             return ck, rows
     best = max(range(len(rows)), key=lambda i: (rows[i]["reward"], -i))
     return Path(rows[best]["checkpoint"]), rows
+
+
+def interpolate_checkpoints(a: str | Path, b: str | Path, alpha: float, out: str | Path) -> Path:
+    """Write the model ``(1 - alpha) * a + alpha * b`` (every floating-point tensor; the others are ``b``'s) to
+    ``out`` with ``b``'s config, processor and layout files (not its optimizer or trainer state).
+
+    Raises:
+        ConfigError: ``a`` or ``b`` holds no full model weights (a LoRA adapter alone cannot be interpolated).
+    """
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    a, b, out = Path(a), Path(b), Path(out)
+    weights = {}
+    for ck in (a, b):
+        files = sorted(ck.glob("model*.safetensors"))
+        if not files:
+            raise ConfigError(f"init_select.bisect_steps: {ck} holds no model*.safetensors (full weights needed; "
+                              f"a LoRA adapter alone cannot be interpolated)")
+        weights[ck] = files
+    if [f.name for f in weights[a]] != [f.name for f in weights[b]]:
+        raise ConfigError(f"init_select.bisect_steps: {a} and {b} hold different weight files")
+    if out.exists():
+        shutil.rmtree(out)
+    shutil.copytree(b, out, ignore=shutil.ignore_patterns("model*.safetensors", "optimizer.pt", "scheduler.pt",
+                                                          "rng_state*", "trainer_state.json", "training_args.bin"))
+    for fa, fb in zip(weights[a], weights[b]):
+        ta, tb = load_file(fa), load_file(fb)
+        if ta.keys() != tb.keys():
+            raise ConfigError(f"init_select.bisect_steps: {fa} and {fb} hold different tensors")
+        mixed = {k: (ta[k].double() * (1 - alpha) + tb[k].double() * alpha).to(tb[k].dtype)
+                 if tb[k].is_floating_point() else tb[k] for k in tb}
+        save_file(mixed, out / fb.name, metadata={"format": "pt"})
+    if (b.parent / "data_layout.json").is_file() and not (out / "data_layout.json").is_file():
+        shutil.copy(b.parent / "data_layout.json", out / "data_layout.json")  # the SFT data's layout (trainers.layout)
+    return out
+
+
+def bisect_segment(a: Path, b: Path, reward_a: float, reward_b: float, val: EvalConfig, sel: InitSelection,
+                   work_dir: Path, rows: list[dict]) -> tuple[Path, list[dict]]:
+    """Bisect ``alpha`` on the segment from checkpoint ``a`` (below the target) to ``b`` (past it) for
+    ``sel.bisect_steps`` steps; return the point scored nearest ``sel.target_reward`` (ties: smaller alpha; the
+    ends count, with alpha 0 and 1) and ``rows`` with a row per point."""
+    lo, hi = 0.0, 1.0
+    points = [(0.0, reward_a, a), (1.0, reward_b, b)]
+    for _ in range(sel.bisect_steps):
+        mid = (lo + hi) / 2
+        path = interpolate_checkpoints(a, b, mid, work_dir / f"alpha-{mid:.6f}")
+        row = score(val, f"hf:{path}")
+        rows.append({"checkpoint": str(path), "alpha": mid, "between": [str(a), str(b)], **row})
+        print(f"== validation: {a.name} -> {b.name} at alpha {mid:.4f}: reward {row['reward']:.3f}")
+        points.append((mid, row["reward"], path))
+        if row["reward"] < sel.target_reward:
+            lo = mid
+        else:
+            hi = mid
+    alpha, _, path = min(points, key=lambda p: (abs(p[1] - sel.target_reward), p[0]))
+    for alpha_k, _, p in points:  # keep the chosen point only
+        if p != path and p.parent == work_dir:
+            import shutil
+
+            shutil.rmtree(p, ignore_errors=True)
+    return path, rows
 
 
 def select_start_once(sft_dir: str | Path, cfg: EvalConfig, sel: InitSelection, record: str | Path) -> tuple[str, list]:
@@ -125,7 +206,7 @@ def select_start_once(sft_dir: str | Path, cfg: EvalConfig, sel: InitSelection, 
     record = Path(record)
     with state.main_process_first():
         if state.is_main_process:
-            start, rows = select_start(sft_dir, cfg, sel)
+            start, rows = select_start(sft_dir, cfg, sel, work_dir=record.parent / "start")
             record.parent.mkdir(parents=True, exist_ok=True)
             record.write_text(json.dumps({"start": str(start), "selection": sel.__dict__, "rows": rows}, indent=1))
         got = json.loads(record.read_text())

@@ -1,17 +1,20 @@
 # The skill demo (docs/training.md "A skill from pixels"), one command from a fresh clone:
 #   python -m trainers.grpo --config configs/grpo/skill.yaml
 # 1. expert data (configs/data/skill.yaml) and SFT (configs/sft/skill.yaml) when runs/skill/sft/final is missing;
-# 2. GRPO starts from the first SFT checkpoint whose greedy reward on 48 validation tasks reaches
-#    init_select's target (partial skill, so that GRPO has something to add);
+# 2. GRPO starts from a model with partial skill, so that it has something to add: the SFT checkpoints are scored
+#    in step order on 48 validation tasks; the skill appears between two of them (within a few steps), and 6
+#    bisection steps on the segment between the last one below the target and the first one past it find the
+#    point nearest init_select's target (trainers.heldout.InitSelection; written to runs/skill/grpo/start/);
 # 3. held-out test tasks (configs/eval/skill.yaml): reward curve per iteration, then the table of noop, random,
 #    the start, the final policy and the final policy with its images blanked, in runs/skill/grpo/heldout/.
 model: runs/skill/sft/final
 init_sft_config: configs/sft/skill.yaml
 init_select:
-  target_reward: 0.95     # the first checkpoint past it: between the blind policy (9/16: right sign half the
-                          # time) and the expert (9/8); 48 tasks, so that a sign bias alone rarely reaches it
+  target_reward: 0.85     # partial skill: between the blind policy (9/16: right sign half the time) and the
+                          # expert (9/8); 48 tasks, so that a sign bias alone rarely reaches it
   tasks: 48
   first_task: 900000
+  bisect_steps: 6         # the segment between the two checkpoints around the target, to 1/64 of its length
 eval_config: configs/eval/skill.yaml
 curve_every: 2
 output_dir: runs/skill/grpo

@@ -52,6 +52,71 @@ def test_select_start_picks_the_validation_reward_nearest_the_target_on_validati
         heldout.select_start(tmp_path / "checkpoint-50", cfg, sel)
 
 
+def _weights_ck(d, seed, files=("model.safetensors",)):
+    import torch
+    from safetensors.torch import save_file
+
+    d.mkdir(parents=True)
+    g = torch.Generator().manual_seed(seed)
+    for f in files:
+        save_file({"w": torch.randn(3, 4, generator=g), "b": torch.randn(5, generator=g).to(torch.bfloat16),
+                   "ids": torch.tensor([seed, 7])}, d / f)
+    (d / "config.json").write_text(json.dumps({"seed": seed}))
+    (d / "optimizer.pt").write_text("state")
+    return d
+
+
+def test_interpolated_checkpoint_is_the_weighted_sum_with_bs_files(tmp_path):
+    import torch
+    from safetensors.torch import load_file
+
+    a = _weights_ck(tmp_path / "sft" / "checkpoint-10", 1)
+    b = _weights_ck(tmp_path / "sft" / "checkpoint-20", 2)
+    (tmp_path / "sft" / "data_layout.json").write_text('{"layout": {"image_size": 56}}')
+    out = heldout.interpolate_checkpoints(a, b, 0.25, tmp_path / "start" / "p")
+    ta, tb, got = (load_file(p / "model.safetensors") for p in (a, b, out))
+    assert torch.allclose(got["w"], 0.75 * ta["w"] + 0.25 * tb["w"], atol=1e-6, rtol=0)  # float32: 1e-6
+    expected_b = (0.75 * ta["b"].double() + 0.25 * tb["b"].double()).to(torch.bfloat16)
+    assert got["b"].dtype == torch.bfloat16 and torch.equal(got["b"], expected_b)
+    assert torch.equal(got["ids"], tb["ids"])  # integer tensors are b's
+    assert json.loads((out / "config.json").read_text()) == {"seed": 2} and not (out / "optimizer.pt").exists()
+    assert (out / "data_layout.json").read_text() == '{"layout": {"image_size": 56}}'  # trainers.layout finds it
+    (a / "model.safetensors").unlink()
+    with pytest.raises(ConfigError, match=r"checkpoint-10 holds no model\*\.safetensors \(full weights needed"):
+        heldout.interpolate_checkpoints(a, b, 0.5, tmp_path / "start" / "q")
+
+
+def test_bisection_starts_from_the_point_nearest_the_target_between_the_checkpoints(tmp_path, monkeypatch):
+    d = tmp_path / "sft"
+    _weights_ck(d / "checkpoint-10", 1), _weights_ck(d / "checkpoint-20", 2), _weights_ck(d / "checkpoint-30", 3)
+    calls = []
+
+    def fake_score(cfg, policy, **kw):  # the skill appears between checkpoint-10 and -20: 0.5 -> 1.125 over a
+        calls.append((cfg.num, cfg.first_task))
+        name = policy.rsplit("/", 1)[1]
+        if name.startswith("alpha-"):
+            a = float(name[len("alpha-"):])
+            return {"reward": 0.5 + 0.625 * min(max(4 * (a - 0.2), 0.0), 1.0), "valid_rate": 1.0}
+        return {"reward": {"checkpoint-10": 0.5, "checkpoint-20": 1.125, "checkpoint-30": 1.125}[name],
+                "valid_rate": 1.0}
+
+    monkeypatch.setattr(heldout, "score", fake_score)
+    cfg = EvalConfig(tasks="configs/tasks/skill.yaml", num=48)
+    sel = heldout.InitSelection(target_reward=0.8, tasks=32, bisect_steps=6)
+    start, rows = heldout.select_start(d, cfg, sel, work_dir=tmp_path / "start")
+    # a = 0.5 (1.125), 0.25 (0.625), 0.375 (0.9375), 0.3125 (0.78125), 0.34375 (0.859), 0.328125 (0.820)
+    assert [r.get("alpha") for r in rows] == [None, None, 0.5, 0.25, 0.375, 0.3125, 0.34375, 0.328125]
+    assert start == tmp_path / "start" / "alpha-0.312500" and start.is_dir()
+    assert [p.name for p in (tmp_path / "start").iterdir()] == ["alpha-0.312500"]  # the others are removed
+    assert set(calls) == {(32, 900_000)} and rows[-1]["between"] == [str(d / "checkpoint-10"), str(d / "checkpoint-20")]
+    # without bisection, or when the first checkpoint already reaches the target, a saved checkpoint is the start
+    assert heldout.select_start(d, cfg, heldout.InitSelection(0.8, tasks=32))[0] == d / "checkpoint-20"
+    assert heldout.select_start(d, cfg, heldout.InitSelection(0.4, tasks=32, bisect_steps=6),
+                                work_dir=tmp_path / "s2")[0] == d / "checkpoint-10"
+    with pytest.raises(ConfigError, match=r"init_select\.bisect_steps: expected an integer"):
+        heldout.InitSelection(0.8, bisect_steps=-1).validate()
+
+
 def _run(tmp_path, name, rewards):
     d = tmp_path / name / "heldout"
     d.mkdir(parents=True)

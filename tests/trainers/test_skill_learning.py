@@ -1,10 +1,10 @@
 """The trainer teaches a skill that needs the images (docs/training.md "A skill from pixels"): a reduced run of
-``configs/grpo/skill.yaml`` — expert data, SFT, the start picked on validation tasks, GRPO, held-out table —
-whose final policy beats noop and its own blind control on held-out tasks, and that GRPO does not undo.
+``configs/grpo/skill.yaml`` — expert data, SFT, a partially skilled start found on validation tasks, GRPO,
+held-out table — in which GRPO raises its partial start, and the final policy beats noop and its own blind
+control on held-out tasks.
 
-Not pinned here: GRPO raising a partially skilled start (the issue's target). On this family the tiny model's
-SFT goes from sign-blind to skilled within 2 steps (no partial checkpoint), and GRPO from a sign-blind start did
-not learn the sign in 16 iterations (docs/training.md lists the runs)."""
+The start is the demo's: the tiny model's SFT goes from sign-blind to skilled between two saved checkpoints, and
+the bisection of ``init_select`` finds the point between them whose validation reward is nearest 0.85."""
 
 import json
 from pathlib import Path
@@ -36,16 +36,18 @@ def test_the_chain_learns_an_image_dependent_skill_that_grpo_keeps(tmp_path, mon
     ev = _yaml(tmp_path / "eval.yaml", "configs/eval/skill.yaml", num=32, report_samples=0)
     cfg = apply_overrides(load_config(ROOT / "configs/grpo/skill.yaml", GRPORunConfig), [
         f"model={tmp_path}/sft/final", f"init_sft_config={sft}", f"eval_config={ev}", f"output_dir={tmp_path}/grpo",
-        "iterations=4", "curve_every=2"])  # the demo's start pick (48 validation tasks), 4 GRPO iterations
+        "iterations=6", "curve_every=2"])  # the demo's start pick (48 validation tasks), 6 GRPO iterations
     summary = grpo.train(cfg)
 
     table = json.loads((tmp_path / "grpo" / "heldout" / "table.json").read_text())
     by = {r["name"]: r for r in table["rows"]}
     assert {r["n"] for r in table["rows"]} == {32}
     start, final = by["start"]["reward"], by["final"]["reward"]
-    assert table["selection"][-1]["reward"] >= 0.95  # the start reached the target on the validation tasks
+    picked = next(r for r in table["selection"] if r["checkpoint"] == summary["heldout"]["start"])
+    assert "alpha" in picked and abs(picked["reward"] - 0.85) < 0.15  # a bisection point, partial on validation
+    assert start <= 1.125 - 0.1  # ... and on the test tasks: something left for GRPO to add
     assert start > by["start, images blanked"]["reward"] + 0.2  # SFT taught a decision that needs the images
-    assert final >= start - 0.05  # GRPO keeps it ...
+    assert final >= start + 0.1  # GRPO raises the partial start ...
     assert final > by["final, images blanked"]["reward"] + 0.2  # ... through the images
     assert final > by["noop"]["reward"] + 0.3 and final > by["random"]["reward"] + 0.3
     assert (tmp_path / "grpo" / "heldout" / "curve.png").stat().st_size > 1000
