@@ -268,10 +268,14 @@ def plot_curve(points: list[dict], baselines: dict[str, float], path: str | Path
     ys = [p["reward"] for p in points]
     ax.errorbar(xs, ys, yerr=[p["sem"] for p in points], marker="o", capsize=3, label="GRPO policy (greedy)")
     styles = iter(["--", ":", "-.", (0, (5, 1)), (0, (1, 3))])
+    same: dict[float, list[str]] = {}  # baselines at one value share a line and a label
     for name, value in baselines.items():
+        same.setdefault(round(float(value), 6), []).append(name)
+    for value, names in same.items():
+        name = ", ".join(names)
         ax.axhline(value, linestyle=next(styles, "--"), color="gray", linewidth=1)
-        ax.annotate(f"{name} {value:.2f}", (xs[-1] if xs else 0, value), fontsize=8, color="dimgray",
-                    xytext=(3, 2), textcoords="offset points", ha="right")
+        ax.annotate(f"{name} {value:.2f}", (xs[0] if xs else 0, value), fontsize=8, color="dimgray",
+                    xytext=(3, 2), textcoords="offset points", ha="left")  # left: clear of the legend
     ax.set_xlabel("GRPO iteration")
     ax.set_ylabel("held-out mean reward")
     ax.set_title(title, fontsize=10)
