@@ -133,6 +133,28 @@ def _one_line(label: str, cause: BaseException) -> BaseException:
     return new if str(new) == text else cause
 
 
+RAY_PROBE_TIMEOUT_S = 5.0
+"""Seconds :func:`run_in_ray` waits for a ``HOST:PORT`` Ray address to accept a TCP connection before it calls
+``ray.init``, which retries an unreachable address without end."""
+
+
+def _probe_ray_address(address: str) -> None:
+    """Raise ``ConfigError`` when ``address`` is ``HOST:PORT`` and nothing accepts a connection there within
+    :data:`RAY_PROBE_TIMEOUT_S` (``local``, ``auto`` and ``ray://`` addresses are left to Ray)."""
+    import socket
+
+    from gizmo_gym.errors import ConfigError
+
+    host, sep, port = address.rpartition(":")
+    if not sep or "://" in address or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=RAY_PROBE_TIMEOUT_S).close()
+    except OSError as e:
+        raise ConfigError(f"--ray {address}: no Ray cluster answers there ({e.strerror or type(e).__name__}); start "
+                          f"one with `ray start --head --port={port}` or give its head's address") from None
+
+
 def run_in_ray(fn: Callable, jobs: Iterable, address: str, *, setup: Callable | None = None, setup_args: tuple = (),
                ordered: bool = True, label: Callable | None = None) -> Iterator:
     """Yield ``fn(job)`` for every job, each computed in a Ray task (one CPU) on the cluster at ``address``.
@@ -154,7 +176,8 @@ def run_in_ray(fn: Callable, jobs: Iterable, address: str, *, setup: Callable | 
         The exception that ``setup`` or ``fn`` raised in a task: same type, message prefixed with the job's
             label (the remote traceback chained to it).
         WorkerDied: a Ray worker died or the task could not run (its label named).
-        ConfigError: ``ray`` is not installed.
+        ConfigError: ``ray`` is not installed, or no cluster answers at ``address`` (a ``HOST:PORT`` that accepts
+            no connection within :data:`RAY_PROBE_TIMEOUT_S`, or ``auto`` with none running).
     """
     jobs = list(jobs)
     if not jobs:
@@ -170,8 +193,14 @@ def run_in_ray(fn: Callable, jobs: Iterable, address: str, *, setup: Callable | 
 
     started = not ray.is_initialized()
     if started:
-        ray.init(address=address, **({"include_dashboard": False} if address == "local" else {}),
-                 logging_level="WARNING")
+        from gizmo_gym.errors import ConfigError
+
+        _probe_ray_address(address)
+        try:
+            ray.init(address=address, **({"include_dashboard": False} if address == "local" else {}),
+                     logging_level="WARNING")
+        except ConnectionError as e:  # e.g. "auto" with no cluster on this machine
+            raise ConfigError(f"--ray {address}: {' '.join(str(e).split())}") from None
     task = ray.remote(_ray_call).options(num_cpus=1, max_retries=0)
     refs: dict = {}
     try:

@@ -85,6 +85,26 @@ def test_evaluate_cli_ray_task_error_is_one_line_naming_the_block(tmp_path, caps
     assert err.startswith("error: block 0 (tasks 0..7): ") and "no-such-policy" in err
 
 
+def test_an_address_where_no_cluster_answers_is_a_one_line_error_not_a_hang(tmp_path, capsys):
+    import socket
+
+    from trainers.evaluate import main
+
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ray.shutdown()  # run_in_ray connects only when no Ray is running in this process (the module's is stopped)
+    try:
+        code = main(["--policy", "noop", "--tasks", str(ROOT / "configs" / "eval" / "tiny_tasks.yaml"), "--num", "2",
+                     "--initializer", "random", "--image-size", "32", "--ray", f"127.0.0.1:{port}", "--no-progress",
+                     "--no-report", "--out", str(tmp_path / "o")])
+    finally:
+        ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "\n" not in err
+    assert err.startswith(f"error: --ray 127.0.0.1:{port}: no Ray cluster answers there (")
+
+
 def test_run_in_ray_error_keeps_its_type_and_names_the_job(monkeypatch):
     import ray
 
