@@ -71,13 +71,13 @@ def run_phase(name: str, argv: list[str], log: Path) -> dict:
     t0 = time.perf_counter()
     with open(log, "w") as f:
         proc = subprocess.Popen(argv, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
-        _, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
+        _, status, usage = os.wait4(proc.pid, 0)  # wait4, not wait: the child's own peak RSS comes with it
+    code = os.waitstatus_to_exitcode(status)
     row = {"phase": name, "wall_s": round(time.perf_counter() - t0, 1), "peak_rss_mib": round(usage.ru_maxrss / 1024),
-           "exit": proc.returncode, "log": str(log)}
-    print(f"   {row['wall_s']} s, peak RSS {row['peak_rss_mib']} MiB, exit {row['exit']}", flush=True)
-    if proc.returncode:
-        sys.exit(f"dress rehearsal: phase {name} failed (exit {proc.returncode}); see {log}:\n"
+           "exit": code, "log": str(log)}
+    print(f"   {row['wall_s']} s, peak RSS {row['peak_rss_mib']} MiB, exit {code}", flush=True)
+    if code:
+        sys.exit(f"dress rehearsal: phase {name} failed (exit {code}); see {log}:\n"
                  + "".join(log.read_text().splitlines(keepends=True)[-15:]))
     return row
 

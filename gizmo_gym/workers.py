@@ -163,8 +163,8 @@ def run_in_ray(fn: Callable, jobs: Iterable, address: str, *, setup: Callable | 
     CPUs; ``"auto"``: the cluster this machine belongs to; or ``HOST:PORT``) and shut down afterwards, unless
     it is already initialised in this process (then that instance is used and left running). Tasks are not
     retried, and not cancelled when the caller stops early or a job fails (a Ray started here is shut down;
-    on a joined cluster the rest run to their end). ``fn`` and ``setup`` must be importable on the workers (the package installed there; paths in
-    the jobs must name the same files on every node).
+    on a joined cluster the rest run to their end). ``fn`` and ``setup`` must be importable on the workers (the
+    package installed there; paths in the jobs must name the same files on every node).
 
     Args:
         fn, jobs, setup, setup_args, ordered: as for :func:`run_in_processes`; ``setup`` runs once in each
@@ -179,6 +179,8 @@ def run_in_ray(fn: Callable, jobs: Iterable, address: str, *, setup: Callable | 
         ConfigError: ``ray`` is not installed, or no cluster answers at ``address`` (a ``HOST:PORT`` that accepts
             no connection within :data:`RAY_PROBE_TIMEOUT_S`, or ``auto`` with none running).
     """
+    from gizmo_gym.errors import ConfigError
+
     jobs = list(jobs)
     if not jobs:
         return
@@ -186,15 +188,11 @@ def run_in_ray(fn: Callable, jobs: Iterable, address: str, *, setup: Callable | 
         import ray
         from ray.exceptions import RayError, RayTaskError
     except ImportError:
-        from gizmo_gym.errors import ConfigError
-
         raise ConfigError("--ray: the Ray backend needs the ray package (pip install 'gizmo-gym[ray]')") from None
     import uuid
 
     started = not ray.is_initialized()
     if started:
-        from gizmo_gym.errors import ConfigError
-
         _probe_ray_address(address)
         try:
             ray.init(address=address, **({"include_dashboard": False} if address == "local" else {}),
@@ -202,7 +200,6 @@ def run_in_ray(fn: Callable, jobs: Iterable, address: str, *, setup: Callable | 
         except ConnectionError as e:  # e.g. "auto" with no cluster on this machine
             raise ConfigError(f"--ray {address}: {' '.join(str(e).split())}") from None
     task = ray.remote(_ray_call).options(num_cpus=1, max_retries=0)
-    refs: dict = {}
     try:
         token, body = uuid.uuid4().hex, _importable(fn)
         init = _importable(setup) if setup is not None else None
@@ -223,12 +220,10 @@ def run_in_ray(fn: Callable, jobs: Iterable, address: str, *, setup: Callable | 
             except RayError as e:
                 raise WorkerDied(f"{what}: the Ray task did not finish ({type(e).__name__}: "
                                  f"{' '.join(str(e).split())[:300]})") from e
-            refs.pop(ref)
     finally:
         # No ray.cancel on the tasks still out: a cancel that races a task's own completion aborts the driver
         # process in Ray's core worker ("Check failed: it != submissible_tasks_.end()", ray-project/ray#54846;
         # seen here in CI with ray 2.61). A Ray started here is shut down, which ends its workers; on a cluster
         # joined here the remaining tasks run to their end and their results are dropped.
-        refs.clear()
         if started:
             ray.shutdown()

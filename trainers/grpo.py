@@ -141,17 +141,18 @@ def train(cfg: GRPORunConfig, model=None, processor=None, env_factory=None) -> d
         _sft_warm_start(cfg)
     eval_cfg = _eval_config(cfg) if cfg.eval_config else None
     start, selection = cfg.model, None
-    if cfg.init_select is not None and model is None:
+    pick = cfg.init_select is not None and model is None
+    if pick:
         start, selection = heldout.select_start_once(Path(cfg.model).parent, eval_cfg, cfg.init_select,
                                                      Path(cfg.output_dir) / "init_select.json")
         how = (f"the point of two SFT checkpoints nearest {cfg.init_select.target_reward} after "
                f"{cfg.init_select.bisect_steps} bisection steps" if cfg.init_select.bisect_steps else
                f"the first SFT checkpoint whose validation reward reaches {cfg.init_select.target_reward}, else the best")
         print(f"== GRPO starts from {start} ({how}; validation tasks)")
+    if model is None:  # the start this run loads (a model passed in is the caller's)
         check_start_layout(cfg.env, start, cfg.allow_layout_mismatch)
+    if pick:
         model, processor = load_model(start, cfg.dtype, cfg.attn_implementation), load_processor(start)
-    elif model is None:
-        check_start_layout(cfg.env, start, cfg.allow_layout_mismatch)
     curve = None
     if eval_cfg is not None and cfg.curve_every > 0:
         proc = processor if processor is not None else load_processor(start)

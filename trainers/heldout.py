@@ -188,11 +188,11 @@ def bisect_segment(a: Path, b: Path, reward_a: float, reward_b: float, val: Eval
             lo = mid
         else:
             hi = mid
-    alpha, _, path = min(points, key=lambda p: (abs(p[1] - sel.target_reward), p[0]))
-    for alpha_k, _, p in points:  # keep the chosen point only
-        if p != path and p.parent == work_dir:
-            import shutil
+    import shutil
 
+    _, _, path = min(points, key=lambda p: (abs(p[1] - sel.target_reward), p[0]))
+    for _, _, p in points:  # keep the chosen point only (the checkpoints at the ends are not ours to remove)
+        if p != path and p.parent == work_dir:
             shutil.rmtree(p, ignore_errors=True)
     return path, rows
 
